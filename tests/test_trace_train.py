@@ -10,6 +10,7 @@ import torch
 from trace_pace_addon.data import orca_gen, samples
 from trace_pace_addon.trace import train
 from trace_pace_addon.trace.dataset import NO_MAP_FILL, SampleSet
+from trace_pace_addon.trace.diffusion import unicycle_rollout
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -42,6 +43,25 @@ def test_batches_have_pooled_maps_and_dropout(caches, tmp_path):
     dropped = data.batch(np.arange(16), g, map_dropout=1.0, neighbour_dropout=1.0)
     assert (dropped.raster == NO_MAP_FILL).all() and (dropped.neigh_past == 0).all()
     torch.testing.assert_close(dropped.ego_past, b.ego_past)  # ego history is never dropped
+
+
+def test_mirroring_reflects_history_future_and_map(caches, tmp_path):
+    data = SampleSet([caches[0]], map_resolution=56, crop_dir=tmp_path / "crops")
+    b = data.batch(np.arange(16))
+    m = data.batch(np.arange(16), torch.Generator().manual_seed(0), mirror=1.0)
+    flip = torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])  # x, y, cos, sin, speed, l, w, available
+    torch.testing.assert_close(m.ego_past, b.ego_past * flip)
+    torch.testing.assert_close(m.neigh_past, b.neigh_past * flip)
+    torch.testing.assert_close(m.raster, b.raster.flip(-2))
+    assert (m.raster != b.raster).any()  # the crops are not symmetric, so the flip is seen
+    # the mirrored target is the rollout of the mirrored actions: still a feasible unicycle walk
+    mirrored_states = unicycle_rollout(m.target[..., 4:], m.speed0, 0.1)
+    torch.testing.assert_close(mirrored_states, unicycle_rollout(b.target[..., 4:], b.speed0, 0.1)
+                               * torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, -1.0]))
+    torch.testing.assert_close(m.target, b.target * torch.tensor([1.0, -1.0, 1.0, -1.0, 1.0, -1.0]))
+    half = data.batch(np.arange(16), torch.Generator().manual_seed(0), mirror=0.5)
+    reflected = (half.target[:, :, 1] == -b.target[:, :, 1]).all(1) & (b.target[:, :, 1].abs().amax(1) > 0)
+    assert 0 < int(reflected.sum()) < 16
 
 
 def test_training_lowers_the_loss_resumes_and_exports(caches, tmp_path):

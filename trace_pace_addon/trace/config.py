@@ -60,6 +60,7 @@ class TrainConfig:
     log_every: int = 20
     map_dropout: float = 0.1
     neighbour_dropout: float = 0.1
+    mirror: float = 0.0  # chance of reflecting a training sample across its heading axis (augmentation)
     seed: int = 0
     threads: int = 1
 

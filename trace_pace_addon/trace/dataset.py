@@ -19,6 +19,8 @@ from .. import maps
 from ..data.stats import future_states
 
 NO_MAP_FILL = 0.5  # the value a dropped (or absent) map is filled with
+_HISTORY_ODD = [1, 3]  # history features that change sign under y -> -y: y, sin psi
+_STATE_ODD = [1, 3, 5]  # 6-D states: y, psi, omega
 
 
 @dataclass
@@ -96,7 +98,8 @@ class SampleSet:
         return torch.cat([c.target for c in self.caches])
 
     def batch(self, idx: np.ndarray, generator: Optional[torch.Generator] = None,
-              map_dropout: float = 0.0, neighbour_dropout: float = 0.0) -> Batch:
+              map_dropout: float = 0.0, neighbour_dropout: float = 0.0, mirror: float = 0.0) -> Batch:
+        """`mirror`: chance of reflecting a sample across its heading axis (agent y -> -y)."""
         idx = np.sort(np.asarray(idx))
         parts = []
         for k, c in enumerate(self.caches):
@@ -111,6 +114,8 @@ class SampleSet:
         if neighbour_dropout > 0:
             drop = torch.rand(n, generator=generator) < neighbour_dropout
             b.neigh_past[drop] = 0.0  # availability 0 (and the zeroed features it implies)
+        if mirror > 0:
+            _mirror(b, torch.rand(n, generator=generator) < mirror)
         return b
 
     def _from_cache(self, c: _Cache, sel: torch.Tensor) -> Batch:
@@ -128,6 +133,20 @@ class SampleSet:
             w = c.world_from_agent[sel][has]
             raster[has] = maps.crop_batch_torch(c.rasters, c.raster_meta, ri[has], w[:, :2], w[:, 2])
         return Batch(c.ego_past[sel], neigh, raster, c.speed0[sel], c.target[sel])
+
+
+def _mirror(b: Batch, rows: torch.Tensor) -> None:
+    """Reflect the chosen samples in place. The unicycle rollout is symmetric under (y, psi, omega) ->
+    -(y, psi, omega), so a mirrored walk is as feasible and as likely as the original. Crop rows are
+    flipped about the agent's row: exact up to one 224-grid pixel (8 cm at 12 px/m), as row r sits at
+    y = (r - 112) / 12 and the flip maps it to 223 - r rather than 224 - r."""
+    sign = 1.0 - 2.0 * rows.float()  # -1 for the mirrored samples
+    for k in _HISTORY_ODD:
+        b.ego_past[..., k] *= sign[:, None]
+        b.neigh_past[..., k] *= sign[:, None, None]
+    for k in _STATE_ODD:
+        b.target[..., k] *= sign[:, None]
+    b.raster[rows] = b.raster[rows].flip(-2)
 
 
 def _cat(tensors: list[torch.Tensor]) -> torch.Tensor:

@@ -139,7 +139,7 @@ class Trainer:
     def train_step(self) -> float:
         tc = self.cfg.train
         idx = self._draw(tc.batch_size)
-        batch = self.data.batch(idx, self.gen, tc.map_dropout, tc.neighbour_dropout)
+        batch = self.data.batch(idx, self.gen, tc.map_dropout, tc.neighbour_dropout, tc.mirror)
         t = torch.randint(0, self.schedule.train_steps, (len(idx),), generator=self.gen)
         noise = torch.randn(len(idx), self.cfg.model.horizon, 2, generator=self.gen)
         self.model.train()
