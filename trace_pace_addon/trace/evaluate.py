@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Optional
 
@@ -143,8 +143,7 @@ def run_row(model, schedule, scenes: list[EvalScene], kinds: set[str], mode: str
         targets = targets_fn(sc, k) if targets_fn else sc.gt[:, WAYPOINT_STEP + 1]
         gen = torch.Generator().manual_seed(seed + k)
         objs = objectives_for(sc, kinds, targets, weights, gen)
-        opts = SamplerOptions(samples=options.samples, steps=options.steps, w=options.w, mode=mode,
-                              through_denoiser=options.through_denoiser)
+        opts = replace(options, mode=mode)
         r = sample(model, schedule, sc.ctx, objs, opts, seed=seed + k, progress=progress.sub(k / len(scenes), (k + 1) / len(scenes)))
         pos, head = r.best()
         start = sc.gt[:, :1]
@@ -233,7 +232,8 @@ def table_orca(args, progress: Progress) -> str:
     schedule = Schedule(cfg.diffusion.steps, cfg.diffusion.cosine_s, cfg.diffusion.max_beta, args.steps)
     scenes = load_eval_scenes(Path(args.cache), args.scenes)
     weights = guidance_weights(args.guidance_weights, args.steps)
-    opts = SamplerOptions(samples=args.samples, steps=args.steps, w=args.w, through_denoiser=args.guidance_grad == "denoiser")
+    opts = SamplerOptions(samples=args.samples, steps=args.steps, w=args.w, through_denoiser=args.guidance_grad == "denoiser",
+                          selection=args.selection)
     guidance_rows = [("none", set()), ("obstacle", {"obstacle"}), ("agent", {"agent"}), ("waypoint", {"waypoint"}),
                      ("all three", {"obstacle", "agent", "waypoint"})]
     methods = [("TRACE", "clean"), ("TRACE-Filter", "filter"), ("TRACE-Noisy", "noisy")]
@@ -259,7 +259,8 @@ def table_orca(args, progress: Progress) -> str:
     lines = [f"# TRACE on ORCA-Maps (Table 1 analog)", "",
              f"{len(scenes)} held-out ORCA-Maps scenes of `{Path(args.cache).name}` ({agents} agents), {args.samples} samples, "
              f"{args.steps} denoising steps, w = {args.w}, clean-guidance gradient through "
-             f"{'the denoiser' if args.guidance_grad == 'denoiser' else 'x0 only'}, one open-loop plan per scene scored over 5 s. "
+             f"{'the denoiser' if args.guidance_grad == 'denoiser' else 'x0 only'}, sample selection with coupled losses: "
+             f"{'one index per scene' if args.selection == 'scene' else 'joint'}, one open-loop plan per scene scored over 5 s. "
              f"Weights: `{args.weights or 'assets/trace/trace.pt'}`. ORCA scenes skipped (invalid start): {skipped}."
              + f" Guidance weights: waypoint {weights['waypoint']:g}, agent {weights['agent_avoidance']:g}, "
              f"obstacle {weights['obstacle_avoidance']:g}"
@@ -395,7 +396,8 @@ def table_guidance(args, splits: list[str], progress: Progress) -> list[str]:
         scenes = load_eval_scenes(REPO / "cache" / f"samples_eth_ucy_{split}_test.npz", args.scenes, args.max_agents,
                                   frame_stride=REAL_FRAME_STRIDE)
         sub = progress.sub(j / len(jobs), (j + 1) / len(jobs))
-        opts = SamplerOptions(samples=args.samples, steps=args.steps, w=w, through_denoiser=args.guidance_grad == "denoiser")
+        opts = SamplerOptions(samples=args.samples, steps=args.steps, w=w, through_denoiser=args.guidance_grad == "denoiser",
+                              selection=args.selection)
         wp = run_row(model, schedule, scenes, {"waypoint"}, "clean", opts, weights, args.seed, sub.sub(0, 1 / 3))
         wp_err = score(scenes, wp.positions, wp.headings, {"waypoint"})["guide_err"]
         rng = np.random.default_rng(args.seed)
@@ -469,6 +471,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--guidance-grad", choices=("denoiser", "x0"), default="denoiser",
                    help="clean guidance gradient through the denoiser (reference) or on x0 only (fast)")
     p.add_argument("--guidance-weights", help="override guidance weights, 'name=value,...' (default: the released ones)")
+    p.add_argument("--selection", choices=("scene", "joint"), default="scene",
+                   help="with agent avoidance or groups: one sample index per scene (the reference) or a joint choice")
     p.add_argument("--rows", help="orca: only these guidance rows (comma-separated: none,obstacle,agent,waypoint,all)")
     p.add_argument("--no-orca", action="store_true", help="orca: skip the ORCA baseline row")
     p.add_argument("--seed", type=int, default=0)

@@ -52,7 +52,8 @@ REACHED = 0.5  # metres: a waypoint counts as reached once the path came this cl
 HOLD_RADIUS = 1.0  # metres: within this of its final waypoint a plan settles onto it and stops
 SETTLE_SPEED = 0.4  # m/s: a slower (or standing) agent settles onto its final waypoint as if at this speed
 MOVING = 0.02  # metres per frame: slower frames keep the previous heading
-DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True}
+DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
+            "selection": "joint"}
 OPTION_KEYS = set(DEFAULTS) | {"weights", "value_fn"}
 
 
@@ -269,7 +270,8 @@ def sampler_options(options: dict) -> SamplerOptions:
         raise ValueError(f"TRACE planner: unknown option(s) {', '.join(sorted(unknown))}")
     o = {**DEFAULTS, **{k: v for k, v in options.items() if v is not None}}
     return SamplerOptions(samples=int(o["samples"]), steps=int(o["steps"]), w=float(o["guidance_weight_cfg"]),
-                          mode=str(o["guidance_mode"]), through_denoiser=bool(o["through_denoiser"]))
+                          mode=str(o["guidance_mode"]), through_denoiser=bool(o["through_denoiser"]),
+                          selection=str(o["selection"]))
 
 
 def plan_trace(scene: CrowdScene, progress: Optional[Progress] = None, weights: Optional[str | Path] = None,

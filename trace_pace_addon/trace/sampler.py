@@ -16,9 +16,11 @@ from ..progress import Progress, ensure
 from .dataset import NO_MAP_FILL
 from .diffusion import Schedule, classifier_free
 from .guidance import Objective, Plans, evaluate, total_loss
+from .joint_selection import choose_jointly
 from .model import TraceModel
 
 MODES = ("clean", "noisy", "filter", "none")
+SELECTIONS = ("scene", "joint")
 SCENE_WIDE = ("agent_avoidance", "social_groups")  # losses that couple agents: one sample index per scene
 
 
@@ -31,10 +33,15 @@ class SamplerOptions:
     # clean guidance: differentiate J through the denoiser w.r.t. the noisy actions (the reference), or
     # w.r.t. the predicted clean actions only (CPU-friendly: no backward pass through the network)
     through_denoiser: bool = True
+    # with coupled losses: "scene" = one sample index for every agent (the reference); "joint" = start
+    # there, then let each agent take its own sample while the scene's total loss falls (joint_selection)
+    selection: str = "scene"
 
     def check(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"guidance mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.selection not in SELECTIONS:
+            raise ValueError(f"sample selection: expected one of {', '.join(SELECTIONS)}, got {self.selection!r}")
         if self.samples < 1:
             raise ValueError(f"samples: must be at least 1, got {self.samples}")
 
@@ -135,6 +142,9 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
         final = plans(x)
         losses = {k: v.detach() for k, v in evaluate(objectives, final).items()}
     chosen = choose(losses, n, s, options.mode != "none")
+    coupled = [name for name in SCENE_WIDE if name in losses]
+    if options.selection == "joint" and options.mode != "none" and coupled:
+        chosen = choose_jointly(objectives, final, losses, coupled, chosen)
     return SampleResult(positions=final.positions.numpy(), headings=final.headings.numpy(),
                         speeds=final.speeds.numpy(), losses={k: v.numpy() for k, v in losses.items()},
                         chosen=chosen)
