@@ -175,6 +175,16 @@ def test_settling_onto_the_final_waypoint_decelerates_without_overshoot():
     assert (np.diff(pos[0, :, 0]) >= -1e-9).all() and pos[0, :, 0].max() <= 3 + 1e-9  # monotone, stops on it
     v = np.diff(pos[0, :, 0]) / 0.1
     assert np.abs(np.diff(v)).max() / 0.1 < 3.0  # no jump from walking speed to rest
+    # a plan passing 2 m beside the waypoint and walking on stops at its closest approach instead
+    side = np.stack([x, np.full(52, 2.0)], -1)[None].copy()
+    held = P.hold_at_final_waypoint(s, [0], np.zeros((1, 2)), np.zeros(1), side, np.zeros((1, 52)), 0.1)
+    assert held[0] < 52
+    np.testing.assert_allclose(side[0, -1], [3.0, 2.0], atol=0.07)  # the closest point of the path (x = 3.0 +- 0.06)
+    # a plan still approaching (its closest point is its end) is left alone
+    short = np.stack([x * 0.3, np.full(52, 2.0)], -1)[None].copy()
+    before = short.copy()
+    assert P.hold_at_final_waypoint(s, [0], np.zeros((1, 2)), np.zeros(1), short, np.zeros((1, 52)), 0.1)[0] == 52
+    np.testing.assert_array_equal(short, before)
     # an agent already within the radius stays (and settles onto the waypoint)
     pos2 = np.full((1, 52, 2), 5.0)
     P.hold_at_final_waypoint(s, [1], np.array([[2.8, 0.0]]), np.zeros(1), pos2, np.zeros((1, 52)), 0.1)

@@ -100,3 +100,22 @@ def test_schedule_strides_and_posterior_end():
     assert float(std) == 0
     ac = full.full_alphas_cumprod
     assert (ac[1:] < ac[:-1]).all() and 0 < float(ac[-1]) < 1e-3 < float(ac[0]) < 1
+
+
+def test_finalise_edits_plans_before_the_choice_and_guidance_only_losses_are_not_scored():
+    model, ctx, sch = tiny_model(), context(n=1), Schedule(sample_steps=4)
+    goal = torch.tensor([[1.0, 7.0]])
+    waypoint = G.Objective("waypoint", 1.0, lambda p: G.waypoint_at_time(p.positions, goal, torch.tensor([51])))
+
+    def finalise(p):  # sample 2 is moved onto the goal: the choice must see that
+        pos = p.positions.clone()
+        pos[:, 2] = goal[:, None]
+        return G.Plans(pos, p.headings, p.speeds, p.start, p.dt)
+
+    opts = SamplerOptions(samples=4, steps=4, mode="filter")
+    r = sample(model, sch, ctx, [waypoint], opts, seed=0, finalise=finalise)
+    assert r.chosen.tolist() == [2] and np.allclose(r.positions[0, 2], [1.0, 7.0])
+    # a guidance-only loss that would prefer sample 0 is reported but does not change the choice
+    favour0 = G.Objective("shaping", 1e6, lambda p: torch.arange(4.0)[None].expand(1, 4).clone(), select=False)
+    r = sample(model, sch, ctx, [waypoint, favour0], opts, seed=0, finalise=finalise)
+    assert r.chosen.tolist() == [2] and set(r.losses) == {"waypoint", "shaping"}

@@ -53,6 +53,7 @@ class Objective:
     weight: float
     loss: Callable[[Plans], torch.Tensor]  # -> (N, S)
     agents: Optional[torch.Tensor] = None  # (N,) bool: which agents the loss applies to; None = all
+    select: bool = True  # also counted when choosing among the samples (filtering); False = guidance only
 
 
 def evaluate(objectives: Sequence[Objective], plans: Plans) -> dict[str, torch.Tensor]:

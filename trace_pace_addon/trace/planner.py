@@ -8,20 +8,27 @@ loss; otherwise the global-waypoint progress loss, plus, a change from the refer
 on the point one horizon along the straight line to it, which keeps far-goal progress from drifting
 sideways: on the demo scene it halved the mean distance of plan ends to the last waypoints, 4.1 -> 2.3 m).
 
-Stopping at the last waypoint (an artist expects an agent to stop where its path ends; the ORCA planner
-does; before this the agents passed it by ~1 m, up to 3 m, and came back). Two parts:
+Stopping at the last waypoint (an artist expects an agent to stop where its path ends, as the ORCA planner
+does). Two parts:
 - guidance: while an agent heads for its final waypoint within the horizon it keeps the any-time / at-time
   loss and also gets a low-speed objective after arrival (`guidance.speed_after_arrival`: its speed at the
   steps after the plan first comes within REACHED of the waypoint, that indicator detached so it never holds
   a plan back); once the final waypoint is reached, the stay loss (`guidance.waypoint_stay`: distance to the
   waypoint plus a speed term at every step), so its samples, which the other agents avoid, stand there;
 - a hard stop: guidance is soft (with the bundled weights and 10 steps the chosen plans hover 0.5-0.8 m from
-  a waypoint), so once the chosen plan comes within HOLD_RADIUS of the final waypoint it is replaced from
-  there by a stop on the waypoint (`hold_at_final_waypoint`: a cubic from its velocity there to rest on the
-  waypoint with constant deceleration along the line to it, so no overshoot; heading frozen) and the agent
-  stands still. That last metre is not re-checked against other agents or obstacles. Holding at the closest
-  approach instead (a 0.3 m radius was tried first) left most agents never held, as their plans rarely
-  come that close, and the others off the waypoint with a jump from walking speed to rest.
+  a waypoint), so once a plan comes within HOLD_RADIUS of the final waypoint it is replaced from there by a
+  stop on the waypoint (`hold_at_final_waypoint`: a cubic from its velocity there to rest on the waypoint
+  with constant deceleration along the line to it, so no overshoot; heading frozen) and the agent stands
+  still. A plan that passes within PASS_RADIUS and walks away stops at its closest approach instead (the
+  waypoint is often taken by an agent already standing there). The stop is applied to every sample
+  before the samples are scored and chosen (`FinalStops`), so the choice, and the other agents' avoidance
+  in it, sees where agents will really stand. Holding at the closest approach within 0.3 m (tried first)
+  left most agents never held, as their plans rarely come that close.
+
+Sample choice: with agent avoidance or groups on, the planner's default is the joint choice
+(`joint_selection`; the reference's one index per scene is `selection="scene"`). On the demo scene and
+a 20-agent crossing (`bench/trace_scene_quality.py`, docs/results/trace_scenes.md) it took plan ends
+from 3.9 m to 0.5 m of the last waypoints and agent collisions from 0.4-0.6 to 0.
 """
 from __future__ import annotations
 
@@ -50,6 +57,8 @@ NEIGHBOUR_RADIUS = 15.0
 MAX_NEIGHBOURS = 16
 REACHED = 0.5  # metres: a waypoint counts as reached once the path came this close
 HOLD_RADIUS = 1.0  # metres: within this of its final waypoint a plan settles onto it and stops
+PASS_RADIUS = 3.0  # metres: a plan passing its final waypoint this close and walking away stops at its closest approach
+PASS_AWAY = 0.5  # metres it must draw away after the closest approach to count as passing
 SETTLE_SPEED = 0.4  # m/s: a slower (or standing) agent settles onto its final waypoint as if at this speed
 MOVING = 0.02  # metres per frame: slower frames keep the previous heading
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
@@ -222,9 +231,11 @@ def scene_objectives(scene: CrowdScene, raster: maps.WorldRaster, start: np.ndar
         objectives.append(G.Objective("waypoint_stay", weights["waypoint"],
                                       lambda p: G.waypoint_stay(p.positions, p.speeds, t_goal, zero), torch.tensor(done)))
     if arrive.any():
+        # guidance only: a sample that never arrives has no arrival speed, so filtering by it would prefer
+        # missing the waypoint; the planner's stop (FinalStops) ends the samples that do arrive
         objectives.append(G.Objective("arrival_speed", weights["waypoint"],
                                       lambda p: G.speed_after_arrival(p.positions, p.speeds, t_goal, REACHED),
-                                      torch.tensor(arrive)))
+                                      torch.tensor(arrive), select=False))
     if (kind == 3).any():
         objectives.append(G.Objective("global_waypoint", weights["global_waypoint"],
                                       lambda p: G.global_waypoint(p.positions, p.start, t_goal, t_vpref, p.dt),
@@ -302,13 +313,16 @@ def plan_trace(scene: CrowdScene, progress: Optional[Progress] = None, weights: 
         objectives = [] if sopts.mode == "none" else scene_objectives(
             scene, raster, tracks.points[:, -1], done * dt, reached, horizon, dt, generator, value_fn,
             len(schedule.timesteps))
+        stops = FinalStops(scene, reached, tracks.points[:, -1], tracks.headings[:, -1], dt)
+        use_stops = scene.guidance.waypoints and sopts.mode != "none"
         result = sample(model, schedule, ctx, objectives, sopts, seed=scene.seed * 1000 + chunk,
-                        progress=progress.sub(chunk / chunks, (chunk + 1) / chunks))
+                        progress=progress.sub(chunk / chunks, (chunk + 1) / chunks),
+                        finalise=stops if use_stops else None)
         pos, head = result.best()
-        speed = result.speeds[np.arange(len(pos)), result.chosen, keep - 1]
-        if scene.guidance.waypoints and sopts.mode != "none":
-            held = hold_at_final_waypoint(scene, reached, tracks.points[:, -1], tracks.headings[:, -1], pos, head, dt)
-            speed = np.where(held <= keep - 1, 0.0, speed)
+        rows = np.arange(len(pos))
+        speed = result.speeds[rows, result.chosen, keep - 1]
+        if use_stops:
+            speed = np.where(stops.held[rows, result.chosen] <= keep - 1, 0.0, speed)
         tracks.extend(pos[:, :keep], head[:, :keep], speed)
         _update_reached(scene, reached, pos[:, :keep])
         out_pos.append(pos[:, :keep])
@@ -323,12 +337,40 @@ def plan_trace(scene: CrowdScene, progress: Optional[Progress] = None, weights: 
     return np.concatenate(out_pos, 1), np.concatenate(out_head, 1), extras
 
 
+class FinalStops:
+    """The sampler's `finalise` hook: `hold_at_final_waypoint` applied to every sample of every agent, so
+    the sample choice (and the other agents' avoidance in it) sees agents stopping where they will stop.
+    `held` (N, S): the first standing step of each sample (T where it does not stop)."""
+
+    def __init__(self, scene: CrowdScene, reached: list[int], start: np.ndarray, start_heading: np.ndarray, dt: float):
+        self.scene, self.reached, self.start, self.start_heading, self.dt = scene, reached, start, start_heading, dt
+        self.held: Optional[np.ndarray] = None
+
+    def __call__(self, plans: G.Plans) -> G.Plans:
+        pos, head = plans.positions.numpy().copy(), plans.headings.numpy().copy()
+        original = pos.copy()
+        n, s, t = head.shape
+        self.held = np.stack([hold_at_final_waypoint(self.scene, self.reached, self.start, self.start_heading,
+                                                     pos[:, k], head[:, k], self.dt) for k in range(s)], 1)
+        changed = ~np.all(pos == original, axis=(-1, -2))  # (N, S)
+        speeds = plans.speeds.numpy().copy()
+        if changed.any():
+            steps = np.diff(np.concatenate([np.broadcast_to(self.start[:, None, None], (n, s, 1, 2)), pos], 2), axis=2)
+            speeds = np.where(changed[..., None], np.linalg.norm(steps, axis=-1) / self.dt, speeds)
+        as_tensor = lambda a: torch.as_tensor(a, dtype=plans.positions.dtype)
+        return G.Plans(positions=as_tensor(pos), headings=as_tensor(head), speeds=as_tensor(speeds),
+                       start=plans.start, dt=plans.dt)
+
+
 def hold_at_final_waypoint(scene: CrowdScene, reached: list[int], start: np.ndarray, start_heading: np.ndarray,
                            pos: np.ndarray, head: np.ndarray, dt: float = 0.1) -> np.ndarray:
     """In place: an agent heading for (or past) its final waypoint whose plan enters HOLD_RADIUS of it (or is
-    already inside) settles onto the waypoint from that step: a cubic Hermite curve from its velocity there
-    to rest on the waypoint, lasting 2 gap / speed (constant deceleration along the line to the waypoint,
-    so no overshoot; speeds below SETTLE_SPEED count as SETTLE_SPEED), heading frozen, then standing still.
+    already inside) settles onto the waypoint from that step. A plan that passes the waypoint within
+    PASS_RADIUS and then walks away (the waypoint is taken by someone standing there, or guidance was too
+    weak to bend the path) settles instead onto its point of closest approach, as a walker stops next to
+    an occupied spot rather than walking on. Settling is a cubic Hermite curve from the velocity at that
+    step to rest on the target, lasting 2 gap / speed (constant deceleration along the line to it, so no
+    overshoot; speeds below SETTLE_SPEED count as SETTLE_SPEED), heading frozen, then standing still.
     Returns per agent the first step at which it stands still (pos.shape[1] where not held)."""
     horizon = pos.shape[1]
     held = np.full(len(pos), horizon)
@@ -337,23 +379,36 @@ def hold_at_final_waypoint(scene: CrowdScene, reached: list[int], start: np.ndar
             continue
         goal = np.asarray(a.waypoints[-1].position, dtype=np.float64)
         if np.linalg.norm(start[i] - goal) < HOLD_RADIUS:
-            k, p0, h0, v0 = -1, start[i], start_heading[i], np.zeros(2)
+            k, target = -1, goal
         else:
-            inside = np.flatnonzero(np.linalg.norm(pos[i] - goal, axis=-1) < HOLD_RADIUS)
-            if not len(inside):
+            target = _settle_target(pos[i], goal)
+            if target is None:
                 continue
-            k = int(inside[0])
-            p0, h0 = pos[i, k].copy(), head[i, k]
-            v0 = (p0 - (pos[i, k - 1] if k > 0 else start[i])) / dt
-        gap = float(np.linalg.norm(goal - p0))
+            k = int(np.flatnonzero(np.linalg.norm(pos[i] - target, axis=-1) < HOLD_RADIUS)[0])
+        p0, h0 = (start[i], start_heading[i]) if k < 0 else (pos[i, k].copy(), head[i, k])
+        v0 = np.zeros(2) if k < 0 else (p0 - (pos[i, k - 1] if k > 0 else start[i])) / dt
+        gap = float(np.linalg.norm(target - p0))
         duration = max(2 * gap / max(float(np.linalg.norm(v0)), SETTLE_SPEED), dt)
         m = math.ceil(duration / dt)
         u = np.clip(np.arange(1, horizon - k) / m, 0, 1)[:, None]
         h10, h01 = u * (1 - u) ** 2, u * u * (3 - 2 * u)
-        pos[i, k + 1:] = p0 + (goal - p0) * h01 + (m * dt) * v0 * h10
+        pos[i, k + 1:] = p0 + (target - p0) * h01 + (m * dt) * v0 * h10
         head[i, k + 1:] = h0
         held[i] = min(horizon, k + 1 + m)
     return held
+
+
+def _settle_target(path: np.ndarray, goal: np.ndarray) -> Optional[np.ndarray]:
+    """Where a plan (T, 2) should stop for its final waypoint: the waypoint once the plan enters HOLD_RADIUS;
+    the closest approach when it passes within PASS_RADIUS and then draws away by more than PASS_AWAY;
+    otherwise None (still on its way)."""
+    d = np.linalg.norm(path - goal, axis=-1)
+    if (d < HOLD_RADIUS).any():
+        return goal
+    k = int(d.argmin())
+    if d[k] < PASS_RADIUS and d[k:].max() > d[k] + PASS_AWAY:
+        return path[k].copy()
+    return None
 
 
 def _update_reached(scene: CrowdScene, reached: list[int], executed: np.ndarray) -> None:

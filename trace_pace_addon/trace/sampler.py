@@ -7,7 +7,7 @@ at the posterior mean), "filter" (no gradients, only the choice of sample), "non
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import torch
@@ -87,7 +87,10 @@ def _unconditional(model: TraceModel, ctx: Context):
 
 
 def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequence[Objective],
-           options: SamplerOptions, seed: int = 0, progress: Optional[Progress] = None) -> SampleResult:
+           options: SamplerOptions, seed: int = 0, progress: Optional[Progress] = None,
+           finalise: Optional[Callable[[Plans], Plans]] = None) -> SampleResult:
+    """`finalise` edits the denoised plans before they are scored and chosen (the planner's stops at
+    final waypoints), so the choice sees the motion that will be executed."""
     options.check()
     progress = ensure(progress)
     model.eval()
@@ -140,11 +143,15 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
 
     with torch.no_grad():
         final = plans(x)
+        if finalise is not None:
+            final = finalise(final)
         losses = {k: v.detach() for k, v in evaluate(objectives, final).items()}
-    chosen = choose(losses, n, s, options.mode != "none")
-    coupled = [name for name in SCENE_WIDE if name in losses]
+    scored = [o for o in objectives if o.select]
+    scored_losses = {o.name: losses[o.name] for o in scored}
+    chosen = choose(scored_losses, n, s, options.mode != "none")
+    coupled = [name for name in SCENE_WIDE if name in scored_losses]
     if options.selection == "joint" and options.mode != "none" and coupled:
-        chosen = choose_jointly(objectives, final, losses, coupled, chosen)
+        chosen = choose_jointly(scored, final, scored_losses, coupled, chosen)
     return SampleResult(positions=final.positions.numpy(), headings=final.headings.numpy(),
                         speeds=final.speeds.numpy(), losses={k: v.numpy() for k, v in losses.items()},
                         chosen=chosen)
