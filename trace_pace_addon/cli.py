@@ -91,8 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the built-in default scene end to end: plan, animate, plot, USD")
     p.add_argument("--out", default="demo_out", help="output folder")
-    p.add_argument("--planner", choices=("orca", "trace"), default="orca",
-                   help="planner for the animated crowd; the other one is planned too, for comparison")
+    p.add_argument("--planner", choices=("orca", "trace"), default="trace",
+                   help="planner for the animated crowd (default: TRACE with the bundled weights); the other "
+                        "one is planned too, for comparison")
 
     for name, helptext in (("data", "generate datasets and training-sample caches"),
                            ("train", "train a model (train trace --config FILE)"),
