@@ -73,6 +73,11 @@ assert [w["position"] for w in data["agents"][ia]["waypoints"]] == [[5.0, 0.0], 
 assert data["agents"][ia]["waypoints"][0]["time"] == 3.0 and data["agents"][ia]["waypoints"][1]["time"] is None
 assert sorted(data["groups"][0]) == sorted([a.name, b.name])
 assert names[f"agents[{ia}].waypoints[1]"] == route[1].name
+# guidance weights are set as for 100 denoising steps; the scene carries them for the chosen steps
+settings.steps, settings.weight_obstacle = 10, 10.0
+data, _ = scene_from_blender.read_scene(bpy.context, Path(tempfile.mkdtemp()))
+assert data["guidance"]["weights"]["obstacle_avoidance"] == 100.0
+assert data["guidance"]["weights"]["waypoint"] == settings.weight_waypoint
 
 bpy.ops.crowd.dissolve_group()
 assert a.trace_pace.group == b.trace_pace.group == ""

@@ -117,3 +117,5 @@ def test_guidance_weight_overrides_are_checked():
         {k: v for k, v in E.G.DEFAULT_WEIGHTS.items() if k != "obstacle_avoidance"}
     with pytest.raises(ValueError, match="obstacles"):
         E.guidance_weights("obstacles=3")
+    # weights given for 100 steps (the Blender panel's) scale the same way
+    assert E.G.weights_for_steps(5, {"obstacle_avoidance": 4.0, "waypoint": 1.0}) == {"obstacle_avoidance": 80.0, "waypoint": 1.0}

@@ -14,23 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-DEFAULT_WEIGHTS = {  # released evaluation configs; target/min speed, speed limit and value are ours
-    "waypoint": 30000.0, "global_waypoint": 10000.0, "agent_avoidance": 1000.0, "social_groups": 500.0,
-    "obstacle_avoidance": 10.0, "target_speed": 1000.0, "speed_limit": 1000.0, "min_speed": 1000.0,
-    "value": 1000.0,
-}
-REFERENCE_STEPS = 100  # the released weights go with the 100-step sampler
-
-
-def weights_for_steps(steps: int) -> dict:
-    """The released weights for a sampler of `steps` denoising steps. Guidance takes one gradient step
-    per denoising step; the waypoint and agent terms are strong enough at 10 steps, but the obstacle
-    term loses most of its effect, so its weight grows by 100 / steps (validation sweep in
-    docs/results/trace_notes.md: at 10 steps, obstacle collisions 0.025 -> 0.013)."""
-    weights = dict(DEFAULT_WEIGHTS)
-    weights["obstacle_avoidance"] *= REFERENCE_STEPS / max(1, min(steps, REFERENCE_STEPS))
-    return weights
-
+from .weights import DEFAULT_WEIGHTS, REFERENCE_STEPS, weights_for_steps  # noqa: F401 (the guidance API)
 
 GROUP_DISTANCE = 1.5  # metres between group members
 GROUP_RANDOM_MEMBER = 0.3  # probability of keeping distance to a random member instead of the nearest
