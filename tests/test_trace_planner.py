@@ -74,6 +74,12 @@ def test_option_checks(weights):
         P.plan_trace(scene(), weights=weights, options={"sample": 3})
     with pytest.raises(ValueError, match="guidance mode"):
         P.plan_trace(scene(), weights=weights, options={"guidance_mode": "loud", "samples": 1, "steps": 2})
+    with pytest.raises(ValueError, match="selection"):
+        P.plan_trace(scene(), weights=weights, options={"selection": "best", "samples": 1, "steps": 2})
+    # the command line passes the choice through
+    from trace_pace_addon.cli import build_parser, planner_options
+    args = build_parser().parse_args(["plan", "s.json", "--planner", "trace", "--out", "r.npz", "--selection", "scene"])
+    assert planner_options(args) == {"selection": "scene"}
 
 
 def test_histories_synthesised_or_taken_from_past():

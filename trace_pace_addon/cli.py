@@ -41,7 +41,7 @@ class TerminalProgress:
 def planner_options(args) -> dict:
     """The TRACE options given on a command line (see add_trace_options), as plan_trace's options dict."""
     options = {}
-    for key in ("samples", "guidance_weight_cfg", "steps", "guidance_mode", "weights"):
+    for key in ("samples", "guidance_weight_cfg", "steps", "guidance_mode", "selection", "weights"):
         value = getattr(args, key, None)
         if value is not None:
             options[key] = value
@@ -69,6 +69,9 @@ def add_trace_options(p: argparse.ArgumentParser) -> None:
     trace.add_argument("--guidance-mode", choices=("clean", "noisy", "filter", "none"))
     trace.add_argument("--guidance-grad", choices=("denoiser", "x0"),
                        help="clean guidance gradient through the denoiser (faithful) or on x0 only (faster)")
+    trace.add_argument("--selection", choices=("joint", "scene"),
+                       help="with agent avoidance or groups: choose each agent's sample jointly (default) or one "
+                            "sample index for the whole scene (the paper's filter)")
     trace.add_argument("--weights", help="TRACE weights file (default: the bundled model in assets/trace)")
 
 
