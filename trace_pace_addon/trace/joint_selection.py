@@ -5,7 +5,8 @@ collisions the guidance saw together. With many agents no single index is good f
 demo scene the chosen index left agents 10x further from their sub-goals than their best sample). Here
 that choice is only the start: then each agent in turn takes the sample that minimises the scene's total
 loss given the others' current samples (coordinate descent on the same summed loss the reference
-filters by, so the total never goes up), for a few sweeps or until nothing changes. Coupled losses are
+filters by, so the total never goes up; groups of three or more draw a random member to keep close to,
+as the reference does, which makes their share noisy), for a few sweeps or until nothing changes. Coupled losses are
 re-evaluated with the objectives' own loss functions, so avoidance between mixed indices is checked as
 exactly as within one index.
 """
