@@ -58,7 +58,7 @@ class _EngineJob:
             if settings.planner == 'trace':
                 args += ["--weights", trace_weights(context), "--samples", settings.samples,
                          "--steps", settings.steps, "--cfg-weight", settings.cfg_weight,
-                         "--guidance-mode", settings.guidance_mode]
+                         "--guidance-mode", settings.guidance_mode, "--selection", settings.selection]
             if with_motion:
                 if settings.motion == 'kinematic' and not MOTION_DATABASE.is_file():
                     raise WorkerError(f"Motion database missing: {MOTION_DATABASE} (needed by kinematic motion)")

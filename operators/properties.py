@@ -69,6 +69,9 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
         ('noisy', "Noisy", "Guide the noisy posterior mean (ablation)"),
         ('filter', "Filter", "No gradient guidance; pick the best sample"),
         ('none', "None", "Plain sampling")), default='clean')
+    selection: EnumProperty(name="Sample Choice", items=(
+        ('joint', "Joint", "Each agent's own sample, chosen together so they still avoid each other"),
+        ('scene', "One per Scene", "One sample index for every agent (the paper's filter)")), default='joint')
     cfg_weight: FloatProperty(name="Classifier-free Weight", description="w in (1+w) cond - w uncond",
                               default=0.0, min=-2.0, max=2.0)
     guide_waypoints: BoolProperty(name="Waypoints", default=True)

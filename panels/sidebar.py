@@ -135,6 +135,7 @@ class CROWD_PT_settings(_CrowdPanel, bpy.types.Panel):
         box.prop(s, "samples")
         box.prop(s, "steps")
         box.prop(s, "guidance_mode")
+        box.prop(s, "selection")
         box.prop(s, "cfg_weight")
         for toggle, weight in (("guide_waypoints", "weight_waypoint"), ("guide_agents", "weight_agent"),
                                ("guide_groups", "weight_group"), ("guide_obstacles", "weight_obstacle")):

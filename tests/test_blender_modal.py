@@ -206,6 +206,18 @@ assert abs(spline.points[0].co.x + 3.0) < 0.05 and spline.points[len(spline.poin
 assert "Crowd" not in bpy.data.collections
 assert Path(settings.result_path).is_file() and Path(settings.result_path).parent == TMP / "trace_pace_results"
 
+# Plan with TRACE (bundled weights; few samples and steps, one horizon, so it is quick), every panel option passed.
+settings.planner, settings.samples, settings.steps, settings.duration = 'trace', 2, 2, 4.0
+settings.selection = 'scene'
+ctx = Context()
+op = start(jobs.CROWD_OT_plan, ctx)
+result, seen, passed = run_to_end(jobs.CROWD_OT_plan, op, ctx)
+assert result == {'FINISHED'}, op.reports
+assert op.reports == [({'INFO'}, f"Plan: {N} agents")], op.reports
+from bl_ext.user_default.trace_pace.trace_pace_addon.result import CrowdResult
+assert CrowdResult.load(settings.result_path).planner == "trace"
+settings.planner, settings.duration = 'orca', 30.0
+
 # Animate.
 ctx = Context()
 op = start(jobs.CROWD_OT_animate, ctx)
