@@ -58,7 +58,7 @@ def run_one(setting: dict) -> dict:
         weights = tmp / "trace.pt"
     scene = bench_scene()
     options = {"samples": 20, "steps": setting["steps"], "guidance_mode": setting.get("mode", "clean"),
-               "through_denoiser": setting.get("through_denoiser", True)}
+               "through_denoiser": setting.get("through_denoiser", True), "selection": setting.get("selection", "joint")}
     plan_trace(scene, weights=weights, options={**options, "steps": 2})  # warm-up (model load, allocator)
     times = []
     for _ in range(setting["repeat"]):
@@ -82,6 +82,7 @@ def main(argv=None) -> int:
         print(json.dumps(run_one(json.loads(args.one))))
         return 0
     settings = [{"name": "bundled, fast", "steps": args.steps_fast},
+                {"name": "bundled, fast, one index per scene", "steps": args.steps_fast, "selection": "scene"},
                 {"name": "bundled, fast, x0 gradient", "steps": args.steps_fast, "through_denoiser": False},
                 {"name": "bundled, fastest", "steps": 5},
                 {"name": "bundled, fastest, x0 gradient", "steps": 5, "through_denoiser": False},
