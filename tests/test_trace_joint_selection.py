@@ -28,7 +28,7 @@ def objectives(goals, radii):
     goal = torch.tensor(goals, dtype=torch.float64)
     r = torch.tensor(radii, dtype=torch.float64)
     return [G.Objective("waypoint", 1.0, lambda p: G.waypoint_at_time(p.positions, goal, torch.full((len(goal),), T - 1))),
-            G.Objective("agent_avoidance", 1.0, lambda p: G.agent_collision(p.positions, r, 0.0))]
+            G.agent_avoidance(1.0, r, 0.0)]
 
 
 def test_each_agent_takes_its_own_best_sample_when_nothing_collides():
@@ -56,6 +56,28 @@ def test_a_combination_that_collides_is_avoided():
     assert sorted(chosen.tolist()) == [0, 1]  # one keeps its path, the other stops short
     final = torch.stack([plans.positions[i, chosen[i], -1] for i in range(2)])
     assert torch.linalg.norm(final[0] - final[1]) > 0.6
+
+
+def test_pair_terms_match_the_loss_and_give_the_same_choice_as_full_evaluation():
+    g = torch.Generator().manual_seed(0)
+    n, s = 7, 5
+    pos = torch.randn(n, s, T, 2, generator=g, dtype=torch.float64).cumsum(2) * 0.3
+    plans = G.Plans(pos, torch.zeros(n, s, T, dtype=torch.float64), torch.ones(n, s, T, dtype=torch.float64), pos[:, 0, 0], 0.1)
+    radii = torch.full((n,), 0.4, dtype=torch.float64)
+    paired = G.agent_avoidance(1.0, radii, 0.2)
+    # every sample's pair terms against sample k of the others sum to agent_collision within index k
+    k = 3
+    fixed = pos[:, k]
+    terms = paired.pairs(pos, fixed, torch.arange(n))
+    np.testing.assert_allclose(terms[:, k].sum(-1), G.agent_collision(pos, radii, 0.2)[:, k], atol=1e-9)
+    generic = G.Objective("agent_avoidance", 1.0, paired.loss)  # same loss, no pair terms
+    goal = torch.zeros(n, 2, dtype=torch.float64)
+    wp = G.Objective("waypoint", 1.0, lambda p: G.waypoint_at_time(p.positions, goal, torch.full((n,), T - 1)))
+    losses = G.evaluate([wp, paired], plans)
+    start = choose(losses, n, s, True)
+    fast = choose_jointly([wp, paired], plans, losses, ["agent_avoidance"], start)
+    slow = choose_jointly([wp, generic], plans, losses, ["agent_avoidance"], start)
+    assert fast.tolist() == slow.tolist() and fast.tolist() != start.tolist()
 
 
 def test_selection_option_is_checked():

@@ -113,8 +113,7 @@ def objectives_for(scene: EvalScene, kinds: set[str], targets: Optional[np.ndarr
         objs.append(G.Objective("waypoint", weights["waypoint"], lambda p: G.waypoint_any_time(p.positions, goal)))
     if "agent" in kinds and len(scene.gt) > 1:
         radii = torch.tensor(scene.extent[:, 1] / 2, dtype=torch.float32)
-        objs.append(G.Objective("agent_avoidance", weights["agent_avoidance"],
-                                lambda p: G.agent_collision(p.positions, radii, SOCIAL_BUFFER)))
+        objs.append(G.agent_avoidance(weights["agent_avoidance"], radii, SOCIAL_BUFFER))
     if "obstacle" in kinds and scene.raster is not None:
         length = torch.tensor(scene.extent[:, 0], dtype=torch.float32)
         width = torch.tensor(scene.extent[:, 1], dtype=torch.float32)

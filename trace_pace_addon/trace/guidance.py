@@ -38,6 +38,10 @@ class Objective:
     loss: Callable[[Plans], torch.Tensor]  # -> (N, S)
     agents: Optional[torch.Tensor] = None  # (N,) bool: which agents the loss applies to; None = all
     select: bool = True  # also counted when choosing among the samples (filtering); False = guidance only
+    # for losses that couple agents through symmetric pair terms (agent avoidance): samples (N, S, T, 2),
+    # fixed plans (K, T, 2) of the agents `cols` (K,) -> (N, S, K) pair terms, zero where an agent meets
+    # itself; the loss of agent i is the sum of its pair terms. Lets the joint choice update in O(N S T).
+    pairs: Optional[Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]] = None
 
 
 def evaluate(objectives: Sequence[Objective], plans: Plans) -> dict[str, torch.Tensor]:
@@ -118,6 +122,30 @@ def agent_collision(positions: torch.Tensor, radii: torch.Tensor, buffer: float)
     pen = torch.where(d <= thr, 1 - d / thr, torch.zeros_like(d))
     pen = pen * (1 - torch.eye(n, dtype=pen.dtype))[:, :, None, None]
     return pen.sum(dim=(1, 3))
+
+
+PAIR_BLOCK = 32  # agents per block in agent_collision_pairs (bounds its (block, S, K, T) tensor)
+
+
+def agent_collision_pairs(positions: torch.Tensor, fixed: torch.Tensor, cols: torch.Tensor, radii: torch.Tensor,
+                          buffer: float) -> torch.Tensor:
+    """agent_collision's terms of agent i's samples (N, S, T, 2) against the fixed plans (K, T, 2) of agents
+    `cols`: (N, S, K), summed over t; zero where i is the agent of that column."""
+    n, s = positions.shape[:2]
+    out = positions.new_zeros(n, s, len(cols))
+    for a in range(0, n, PAIR_BLOCK):
+        b = slice(a, a + PAIR_BLOCK)
+        d = _dist(positions[b, :, None], fixed[None, None])  # (block, S, K, T)
+        thr = (radii[b, None] + radii[cols][None] + buffer)[:, None, :, None]
+        out[b] = torch.where(d <= thr, 1 - d / thr, torch.zeros_like(d)).sum(-1)
+    same = torch.arange(n)[:, None] == cols[None]  # (N, K)
+    return out.masked_fill(same[:, None, :], 0.0)
+
+
+def agent_avoidance(weight: float, radii: torch.Tensor, buffer: float) -> Objective:
+    """The agent-avoidance objective, with its pair terms for the joint sample choice."""
+    return Objective("agent_avoidance", weight, lambda p: agent_collision(p.positions, radii, buffer),
+                     pairs=lambda pos, fixed, cols: agent_collision_pairs(pos, fixed, cols, radii, buffer))
 
 
 FOOTPRINT_N = 10  # 10 x 10 points per footprint, as the reference

@@ -34,22 +34,37 @@ def scene_total(objectives: Sequence[Objective], plans: Plans, losses: dict[str,
 def choose_jointly(objectives: Sequence[Objective], plans: Plans, losses: dict[str, torch.Tensor],
                    coupled_names: Sequence[str], start: np.ndarray, sweeps: int = SWEEPS) -> np.ndarray:
     """(N,) sample per agent, starting from `start` (the scene-wide index). `losses` (name -> (N, S)) are
-    those of `plans`; the ones named in `coupled_names` are recomputed for every candidate."""
-    coupled_objectives = [o for o in objectives if o.name in coupled_names]
+    those of `plans`; the ones named in `coupled_names` are recomputed for every candidate: from their pair
+    terms where the objective has them (agent avoidance: one column update per change), otherwise by
+    evaluating the objective on the whole scene for each agent's candidates."""
+    coupled = [o for o in objectives if o.name in coupled_names]
+    paired = [o for o in coupled if o.pairs is not None]
+    generic = [o for o in coupled if o.pairs is None]
     independent = _independent(losses, coupled_names)
     n, s = independent.shape
     chosen = start.astype(np.int64).copy()
-    if n < 2 or not coupled_objectives:
+    if n < 2 or not coupled:
         return chosen
+    everyone = torch.arange(n)
+
+    def pair_terms(cols: torch.Tensor) -> torch.Tensor:  # (N, S, len(cols)) against the chosen plans of cols
+        fixed = plans.positions[cols, torch.as_tensor(chosen[cols.numpy()])]
+        return sum(o.pairs(plans.positions, fixed, cols) for o in paired)
+
+    pairs = pair_terms(everyone) if paired else None
     for _ in range(sweeps):
         changed = False
         for i in range(n):
-            trial = _fixed(plans, chosen, vary=i)
-            coupled = evaluate(coupled_objectives, trial)
-            cost = independent[i] + sum(v.sum(0) for v in coupled.values())  # (S,): total over agents
+            cost = independent[i].clone()
+            if pairs is not None:
+                cost += 2 * pairs[i].sum(-1)  # symmetric terms: agent i's loss and each partner's share
+            if generic:
+                cost += sum(v.sum(0) for v in evaluate(generic, _fixed(plans, chosen, vary=i)).values())
             best = int(torch.argmin(cost))
             if cost[best] < cost[chosen[i]] - 1e-9:
                 chosen[i], changed = best, True
+                if pairs is not None:
+                    pairs[:, :, i] = pair_terms(torch.tensor([i]))[:, :, 0]
         if not changed:
             break
     return chosen

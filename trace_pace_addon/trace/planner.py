@@ -244,8 +244,7 @@ def scene_objectives(scene: CrowdScene, raster: maps.WorldRaster, start: np.ndar
                                       lambda p: G.waypoint_any_time(p.positions, t_subgoal), mask(3)))
     if g.agent_avoidance and n > 1:
         radii = torch.tensor(scene.radii(), dtype=torch.float32)
-        objectives.append(G.Objective("agent_avoidance", weights["agent_avoidance"],
-                                      lambda p: G.agent_collision(p.positions, radii, g.social_distance)))
+        objectives.append(G.agent_avoidance(weights["agent_avoidance"], radii, g.social_distance))
     if g.obstacle_avoidance and (scene.obstacles or scene.walkable):
         size = torch.tensor(2 * scene.radii(), dtype=torch.float32)
         walkable = G.WalkableMap(raster)
