@@ -27,8 +27,9 @@ does). Two parts:
 
 Sample choice: with agent avoidance or groups on, the planner's default is the joint choice
 (`joint_selection`; the reference's one index per scene is `selection="scene"`). On the demo scene and
-a 20-agent crossing (`bench/trace_scene_quality.py`, docs/results/trace_scenes.md) it took plan ends
-from 3.9 m to 0.5 m of the last waypoints and agent collisions from 0.4-0.6 to 0.
+a 20-agent crossing (`bench/trace_scene_quality.py`, docs/results/trace_scenes.md, 3 seeds) it took the
+mean distance of plan ends to the last waypoints from 1.35 to 0.43 m (demo) and 1.83 to 0.39 m (crossing),
+and agent collisions from 0.4-0.6 to 0.
 """
 from __future__ import annotations
 
@@ -348,7 +349,7 @@ class FinalStops:
     def __call__(self, plans: G.Plans) -> G.Plans:
         pos, head = plans.positions.numpy().copy(), plans.headings.numpy().copy()
         original = pos.copy()
-        n, s, t = head.shape
+        n, s = head.shape[:2]
         self.held = np.stack([hold_at_final_waypoint(self.scene, self.reached, self.start, self.start_heading,
                                                      pos[:, k], head[:, k], self.dt) for k in range(s)], 1)
         changed = ~np.all(pos == original, axis=(-1, -2))  # (N, S)
