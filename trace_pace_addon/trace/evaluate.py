@@ -28,7 +28,7 @@ from ..progress import Progress
 from . import guidance as G
 from .diffusion import Schedule
 from .config import TraceConfig
-from .planner import DEFAULT_WEIGHTS, load_model
+from .planner import DEFAULT_WEIGHTS_FILE, load_model
 from .sampler import Context, SamplerOptions, sample
 
 REPO = Path(__file__).resolve().parents[2]
@@ -226,13 +226,18 @@ def fmt(v: float, digits: int = 3) -> str:
     return "-" if v != v else f"{v:.{digits}f}"
 
 
+def guided_options(args, w: float) -> SamplerOptions:
+    """Sampler options of the guided rows, from the command line."""
+    return SamplerOptions(samples=args.samples, steps=args.steps, w=w, through_denoiser=args.guidance_grad == "denoiser",
+                          selection=args.selection)
+
+
 def table_orca(args, progress: Progress) -> str:
     model, cfg = load_model(args.weights)
     schedule = Schedule(cfg.diffusion.steps, cfg.diffusion.cosine_s, cfg.diffusion.max_beta, args.steps)
     scenes = load_eval_scenes(Path(args.cache), args.scenes)
     weights = guidance_weights(args.guidance_weights, args.steps)
-    opts = SamplerOptions(samples=args.samples, steps=args.steps, w=args.w, through_denoiser=args.guidance_grad == "denoiser",
-                          selection=args.selection)
+    opts = guided_options(args, args.w)
     guidance_rows = [("none", set()), ("obstacle", {"obstacle"}), ("agent", {"agent"}), ("waypoint", {"waypoint"}),
                      ("all three", {"obstacle", "agent", "waypoint"})]
     methods = [("TRACE", "clean"), ("TRACE-Filter", "filter"), ("TRACE-Noisy", "noisy")]
@@ -316,7 +321,7 @@ def constant_velocity(scenes: list[EvalScene], samples: int = 1, seed: int = 0) 
 
 def eth_ucy_training_splits(weights: Optional[str]) -> set[str]:
     """The leave-one-out splits whose ETH/UCY training caches trained these weights (from config.json)."""
-    path = Path(weights or DEFAULT_WEIGHTS)
+    path = Path(weights or DEFAULT_WEIGHTS_FILE)
     if not path.with_name("config.json").is_file():
         raise FileNotFoundError(f"TRACE weights {path}: no config.json beside them (wrong --weights, "
                                 "--mixed-weights or --split-weights path, or the model is not trained yet)")
@@ -395,8 +400,7 @@ def table_guidance(args, splits: list[str], progress: Progress) -> list[str]:
         scenes = load_eval_scenes(REPO / "cache" / f"samples_eth_ucy_{split}_test.npz", args.scenes, args.max_agents,
                                   frame_stride=REAL_FRAME_STRIDE)
         sub = progress.sub(j / len(jobs), (j + 1) / len(jobs))
-        opts = SamplerOptions(samples=args.samples, steps=args.steps, w=w, through_denoiser=args.guidance_grad == "denoiser",
-                              selection=args.selection)
+        opts = guided_options(args, w)
         wp = run_row(model, schedule, scenes, {"waypoint"}, "clean", opts, weights, args.seed, sub.sub(0, 1 / 3))
         wp_err = score(scenes, wp.positions, wp.headings, {"waypoint"})["guide_err"]
         rng = np.random.default_rng(args.seed)

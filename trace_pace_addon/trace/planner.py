@@ -52,7 +52,7 @@ from .model import TraceModel
 from .sampler import Context, SamplerOptions, sample
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "trace"
-DEFAULT_WEIGHTS = ASSETS / "trace.pt"
+DEFAULT_WEIGHTS_FILE = ASSETS / "trace.pt"
 REPLAN_STEPS = 20  # execute 2 s of each plan
 NEIGHBOUR_RADIUS = 15.0
 MAX_NEIGHBOURS = 16
@@ -71,7 +71,7 @@ OPTION_KEYS = set(DEFAULTS) | {"weights", "value_fn"}
 
 
 def load_model(weights: Optional[str | Path] = None) -> tuple[TraceModel, TraceConfig]:
-    path = Path(weights) if weights else DEFAULT_WEIGHTS
+    path = Path(weights) if weights else DEFAULT_WEIGHTS_FILE
     if not path.is_file():
         raise FileNotFoundError(
             f"TRACE weights not found: {path} (train them with `python -m trace_pace_addon train trace "
