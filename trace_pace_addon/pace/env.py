@@ -1,0 +1,204 @@
+"""Batched reference-tracking environment: N humanoids in one MuJoCo world, each tracking its own clips.
+
+The CPU route of reference/PACER.md, step 2:
+- residual PD targets: the action is an offset (ACTION_SCALE rad per unit) added to the reference pose of
+  the next frame, so a zero action already plays the reference;
+- reference-state initialisation (episodes start at a random frame with the reference's velocities) and
+  early termination (pelvis more than TERMINATE_DISTANCE from the reference, or a non-foot body touching
+  the ground);
+- a root assist: a PD wrench on the pelvis towards the reference root, scaled by `assist` in [0, 1],
+  which the training curriculum lowers to zero; its size is penalised in the reward and reported.
+Observation (all in the heading frame of the humanoid's pelvis) and reward are documented at
+`observe` and `_reward`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from ..motion.body import BodyShape
+from ..motion.skeleton import JOINT_NAMES, quat_conj, quat_mul, quat_rotate, quat_to_axis_angle, quat_to_matrix
+from .humanoid import NUM_HINGES, SUBSTEPS
+from .reference import ReferenceBank, make_bank, random_shapes
+from .world import World, build_world
+
+ACTION_SCALE = 0.3
+TERMINATE_DISTANCE = 0.5  # m, pelvis from the reference pelvis
+MAX_EPISODE = 300  # control steps (10 s)
+KEY_BODIES = tuple(JOINT_NAMES.index(n) for n in ("head", "left_wrist", "right_wrist", "left_ankle", "right_ankle"))
+ASSIST_KP, ASSIST_KD = 400.0, 40.0  # per kg: m/s^2 per metre, per m/s
+ASSIST_ROT_KP, ASSIST_ROT_KD = 300.0, 30.0  # N m per rad, per rad/s, for a 77 kg body
+GRAVITY = 9.81
+_DEFAULT_SHAPE = BodyShape().to_array()
+_SHAPE_SCALE = np.array([0.15, 0.5, 0.05, 0.05, 0.05, 0.05, 0.05, 0.1, 0.05, 0.05], np.float32)
+
+
+def heading_of_root(root_quat: np.ndarray) -> np.ndarray:
+    """Heading (radians from +X) of MuJoCo root quaternions: the rest pose faces -Y."""
+    fwd = quat_rotate(root_quat, np.array([0.0, -1.0, 0.0]))
+    return np.arctan2(fwd[..., 1], fwd[..., 0])
+
+
+def _heading_inverse(heading: np.ndarray) -> np.ndarray:
+    half = -0.5 * heading
+    z = np.zeros_like(half)
+    return np.stack([np.cos(half), z, z, np.sin(half)], -1)
+
+
+def _six_d(q: np.ndarray) -> np.ndarray:
+    m = quat_to_matrix(q)
+    return m[..., :, :2].reshape(q.shape[:-1] + (6,))
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+@dataclass
+class EnvConfig:
+    num_envs: int = 32
+    clips_per_body: int = 8
+    clip_seconds: float = 10.0
+    max_speed: float = 2.0
+    seed: int = 0
+
+
+class TrackingEnv:
+    """`reset()` -> obs; `step(actions)` -> (obs, reward, terminated, truncated, info)."""
+
+    OBS_SIZE = 1 + 6 + 6 + NUM_HINGES * 2 + 15 + NUM_HINGES + 3 + 1 + 6 + 3 + 15 + 10 + 1
+    ACT_SIZE = NUM_HINGES
+
+    def __init__(self, config: EnvConfig):
+        self.config = config
+        self.rng = np.random.default_rng(config.seed)
+        n = config.num_envs
+        self.shapes = random_shapes(self.rng, n)
+        self.bank: ReferenceBank = make_bank(self.shapes, config.clips_per_body, self.rng, config.clip_seconds,
+                                             config.max_speed)
+        self.world: World = build_world(self.shapes, collide_agents=False)
+        self.shape_obs = np.stack([(s.to_array() - _DEFAULT_SHAPE) / _SHAPE_SCALE for s in self.shapes])
+        self.clips_of = [np.flatnonzero(self.bank.owner == k) for k in range(n)]
+        self.clip = np.zeros(n, int)
+        self.frame = np.zeros(n, int)
+        self.age = np.zeros(n, int)
+        self.assist = 1.0
+        self.last_assist_force = np.zeros(n)
+
+    def refresh_clips(self) -> None:
+        """New random paths for the same bodies."""
+        c = self.config
+        self.bank = make_bank(self.shapes, c.clips_per_body, self.rng, c.clip_seconds, c.max_speed)
+
+    # ------------------------------------------------------------ state
+
+    def _reset_envs(self, envs: np.ndarray) -> None:
+        w, b = self.world, self.bank
+        for k in envs:
+            c = self.rng.choice(self.clips_of[k])
+            f = int(self.rng.integers(0, b.frames - 30))
+            self.clip[k], self.frame[k], self.age[k] = c, f, 0
+            w.set_state(k, b.root_pos[c, f], b.root_quat[c, f], b.hinges[c, f], b.root_vel[c, f],
+                        b.root_angvel[c, f], b.hinge_vel[c, f])
+        w.data.xfrc_applied[:] = 0.0
+        mujoco.mj_forward(w.model, w.data)
+
+    def reset(self) -> np.ndarray:
+        self._reset_envs(np.arange(self.config.num_envs))
+        return self.observe()
+
+    def _state(self):
+        w, d = self.world, self.world.data
+        root = d.qpos[w.root_qpos[:, None] + np.arange(7)]
+        vel = d.qvel[w.root_qvel[:, None] + np.arange(6)]
+        return (root[:, :3], root[:, 3:], d.qpos[w.hinge_qpos], vel[:, :3], vel[:, 3:], d.qvel[w.hinge_qvel],
+                d.xpos[w.bodies])
+
+    def observe(self) -> np.ndarray:
+        """Self state, the reference's next frame relative to it, body shape and assist level.
+
+        Self: pelvis height above ground, pelvis rotation (6-D) in the heading frame, pelvis linear velocity
+        (heading frame) and angular velocity (body frame), hinge angles and velocities (x0.1), key bodies
+        (head, wrists, ankles) relative to the pelvis. Reference at the next frame: hinge offsets from now,
+        pelvis offset, its height, rotation and velocity, key bodies; then 10 shape values and the assist.
+        """
+        b = self.bank
+        pos, quat, hinges, vel, angvel, hinge_vel, bodies = self._state()
+        c, f = self.clip, np.minimum(self.frame + 1, b.frames - 1)
+        inv = _heading_inverse(heading_of_root(quat))
+        ground = self.world.heightfield.height_at(pos[:, :2])
+        ref_pos = b.root_pos[c, f]
+        key = bodies[:, KEY_BODIES] - pos[:, None]
+        ref_key = b.bodies[c, f][:, KEY_BODIES] - ref_pos[:, None]
+        inv_k = inv[:, None]
+        parts = [
+            (pos[:, 2] - ground)[:, None], _six_d(quat_mul(inv, quat)), quat_rotate(inv, vel), angvel,
+            hinges, 0.1 * hinge_vel, quat_rotate(inv_k, key).reshape(len(c), -1),
+            _wrap(b.hinges[c, f] - hinges), quat_rotate(inv, ref_pos - pos),
+            (ref_pos[:, 2] - self.world.heightfield.height_at(ref_pos[:, :2]))[:, None],
+            _six_d(quat_mul(inv, b.root_quat[c, f])), quat_rotate(inv, b.root_vel[c, f]),
+            quat_rotate(inv_k, ref_key).reshape(len(c), -1), self.shape_obs,
+            np.full((len(c), 1), self.assist),
+        ]
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+    # ------------------------------------------------------------ stepping
+
+    def _apply_assist(self, c, f, pos, quat, vel, angvel) -> np.ndarray:
+        w, b = self.world, self.bank
+        m = w.masses[:, None]
+        force = self.assist * m * (ASSIST_KP * (b.root_pos[c, f] - pos) + ASSIST_KD * (b.root_vel[c, f] - vel))
+        err = quat_to_axis_angle(quat_mul(b.root_quat[c, f], quat_conj(quat)))  # world frame
+        ang_world = quat_rotate(quat, angvel)
+        ref_ang_world = quat_rotate(b.root_quat[c, f], b.root_angvel[c, f])
+        torque = self.assist * (m / 77.0) * (ASSIST_ROT_KP * err + ASSIST_ROT_KD * (ref_ang_world - ang_world))
+        w.data.xfrc_applied[w.bodies[:, 0], :3] = force
+        w.data.xfrc_applied[w.bodies[:, 0], 3:] = torque
+        return np.linalg.norm(force, axis=1)
+
+    def step(self, actions: np.ndarray):
+        w, b, d = self.world, self.bank, self.world.data
+        n = self.config.num_envs
+        c, f = self.clip, np.minimum(self.frame + 1, b.frames - 1)
+        targets = b.hinges[c, f] + ACTION_SCALE * np.clip(actions, -4.0, 4.0)
+        d.ctrl[w.actuators] = targets
+        force_sum = np.zeros(n)
+        for _ in range(SUBSTEPS):
+            pos, quat, _, vel, angvel, _, _ = self._state()
+            if self.assist > 0:
+                force_sum += self._apply_assist(c, f, pos, quat, vel, angvel)
+            mujoco.mj_step(w.model, d)
+        self.last_assist_force = force_sum / SUBSTEPS
+        self.frame = f
+        self.age += 1
+        fell, _ = w.contacts()
+        reward, far = self._reward(fell)
+        terminated = fell | far
+        truncated = ~terminated & ((self.frame >= b.frames - 1) | (self.age >= MAX_EPISODE))
+        info = {"assist_force": self.last_assist_force.copy(), "fell": fell, "far": far}
+        done = terminated | truncated
+        if done.any():
+            info["final_obs"] = self.observe()[done]
+            self._reset_envs(np.flatnonzero(done))
+        return self.observe(), reward.astype(np.float32), terminated, truncated, info
+
+    def _reward(self, fell):
+        """DeepMimic-style tracking terms, minus the assist used (as a fraction of body weight).
+
+        0.5 pose + 0.05 joint velocity + 0.15 key bodies (relative to the pelvis) + 0.2 pelvis position
+        + 0.1 pelvis rotation; each term is exp(-k * squared error).
+        """
+        b = self.bank
+        pos, quat, hinges, _, _, hinge_vel, bodies = self._state()
+        c, f = self.clip, self.frame
+        pose = np.sum(_wrap(hinges - b.hinges[c, f]) ** 2, axis=1)
+        speed = np.sum((hinge_vel - b.hinge_vel[c, f]) ** 2, axis=1)
+        key = (bodies[:, KEY_BODIES] - pos[:, None]) - (b.bodies[c, f][:, KEY_BODIES] - b.root_pos[c, f][:, None])
+        root_err = np.linalg.norm(pos - b.root_pos[c, f], axis=1)
+        rot_err = np.linalg.norm(quat_to_axis_angle(quat_mul(b.root_quat[c, f], quat_conj(quat))), axis=1)
+        r = (0.5 * np.exp(-2.0 * pose) + 0.05 * np.exp(-0.1 * speed) + 0.15 * np.exp(-40.0 * np.sum(key ** 2, (1, 2)))
+             + 0.2 * np.exp(-10.0 * root_err ** 2) + 0.1 * np.exp(-2.0 * rot_err ** 2))
+        r -= 0.1 * self.last_assist_force / (self.world.masses * GRAVITY)
+        return r, root_err > TERMINATE_DISTANCE

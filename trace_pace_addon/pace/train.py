@@ -1,0 +1,331 @@
+"""PPO for the physics tracker, readable top to bottom (CleanRL's layout), over worker processes.
+
+    python -m trace_pace_addon train pace --config configs/pace_tracker.json --run runs/pace_tracker
+
+Why our own PPO and not rsl-rl-lib / skrl / stable-baselines3: the environment is CPU MuJoCo in numpy
+worker processes, and what the run needs around PPO is ours anyway (the root-assist curriculum, bootstrap
+on truncation, checkpoints that resume the curriculum, weights that load with weights_only=True). The
+libraries expect GPU tensor environments (rsl-rl, skrl) or gym's per-env API and pickle their checkpoints
+(stable-baselines3); the PPO update itself is 40 lines here.
+
+Each worker process steps `envs_per_worker` humanoids in one MuJoCo model; the main process runs the
+policy and the update. The run checkpoints every `checkpoint_minutes` to RUN/checkpoint.pt and resumes
+from it, appends one line per epoch to RUN/progress.csv, and exports RUN/policy.pt (the weights a user
+needs, with the observation normaliser) at every checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .env import ACTION_SCALE, EnvConfig, TrackingEnv
+from .policy import ActorCritic
+
+
+@dataclass
+class TrainConfig:
+    workers: int = 2
+    envs_per_worker: int = 32
+    clips_per_body: int = 8
+    max_speed: float = 2.0
+    refresh_clips_every: int = 100  # epochs: new random paths so the tracker does not learn a fixed set
+    steps_per_epoch: int = 32
+    update_epochs: int = 5
+    minibatches: int = 4
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    max_grad_norm: float = 1.0
+    target_kl: float = 0.01
+    hidden: list = field(default_factory=lambda: [512, 256])
+    init_log_std: float = -1.0
+    # Assist curriculum: falls per 10 s of simulated time (an EMA over epochs) decide the direction.
+    assist_start: float = 1.0
+    assist_step: float = 0.01
+    assist_lower_below: float = 0.5
+    assist_raise_above: float = 2.0
+    total_samples: int = 200_000_000
+    checkpoint_minutes: float = 5.0
+    seed: int = 0
+    threads: int = 1  # torch threads in the main process; 2 spin against the workers and run 10x slower
+
+    @classmethod
+    def load(cls, path) -> "TrainConfig":
+        data = json.loads(Path(path).read_text())
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"{path}: unknown field(s) {', '.join(sorted(unknown))}")
+        return cls(**data)
+
+
+# ---------------------------------------------------------------- worker processes
+
+
+def _worker(conn, env_config: EnvConfig) -> None:
+    torch.set_num_threads(1)
+    env = TrackingEnv(env_config)
+    while True:
+        command, payload = conn.recv()
+        if command == "reset":
+            conn.send(env.reset())
+        elif command == "step":
+            obs, reward, term, trunc, info = env.step(payload)
+            conn.send((obs, reward, term, trunc, info))
+        elif command == "assist":
+            env.assist = payload
+        elif command == "refresh":
+            env.refresh_clips()
+            conn.send(True)
+        elif command == "close":
+            conn.close()
+            return
+
+
+class WorkerPool:
+    """Several TrackingEnvs in processes, seen as one batch."""
+
+    def __init__(self, config: TrainConfig, seed: int):
+        ctx = mp.get_context("spawn")
+        self.conns, self.procs = [], []
+        for w in range(config.workers):
+            parent, child = ctx.Pipe()
+            env_config = EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
+                                   max_speed=config.max_speed, seed=seed * 1000 + w)
+            proc = ctx.Process(target=_worker, args=(child, env_config), daemon=True)
+            proc.start()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    def _all(self, command, payloads=None):
+        for i, c in enumerate(self.conns):
+            c.send((command, None if payloads is None else payloads[i]))
+        return [c.recv() for c in self.conns]
+
+    def reset(self) -> np.ndarray:
+        return np.concatenate(self._all("reset"))
+
+    def step(self, actions: np.ndarray):
+        parts = self._all("step", np.split(actions, len(self.conns)))
+        obs, reward, term, trunc = (np.concatenate([p[i] for p in parts]) for i in range(4))
+        final = [p[4].get("final_obs", np.zeros((0, obs.shape[1]), np.float32)) for p in parts]
+        assist = np.concatenate([p[4]["assist_force"] for p in parts])
+        return obs, reward, term, trunc, np.concatenate(final), assist
+
+    def set_assist(self, value: float) -> None:
+        for c in self.conns:
+            c.send(("assist", value))
+
+    def refresh(self) -> None:
+        self._all("refresh")
+
+    def close(self) -> None:
+        for c in self.conns:
+            c.send(("close", None))
+        for p in self.procs:
+            p.join(timeout=5)
+
+
+# ---------------------------------------------------------------- PPO
+
+
+def gae(rewards, values, dones, last_value, gamma, lam):
+    """Advantages and returns; `dones` end the episode after that step (no bootstrap across it)."""
+    steps = len(rewards)
+    adv = torch.zeros_like(rewards)
+    running = torch.zeros_like(last_value)
+    for t in reversed(range(steps)):
+        next_value = last_value if t == steps - 1 else values[t + 1]
+        alive = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_value * alive - values[t]
+        running = delta + gamma * lam * alive * running
+        adv[t] = running
+    return adv, adv + values
+
+
+def ppo_update(policy, optimizer, batch, config: TrainConfig) -> dict:
+    obs, actions, old_logp, adv, returns = batch
+    n = len(obs)
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    size = n // config.minibatches
+    kls = []
+    for _ in range(config.update_epochs):
+        order = torch.randperm(n)
+        for start in range(0, n, size):
+            idx = order[start:start + size]
+            dist = policy.distribution(obs[idx])
+            logp = dist.log_prob(actions[idx]).sum(-1)
+            log_ratio = logp - old_logp[idx]
+            ratio = log_ratio.exp()
+            pg = -torch.min(ratio * adv[idx], ratio.clamp(1 - config.clip, 1 + config.clip) * adv[idx]).mean()
+            v_loss = 0.5 * ((policy.value(obs[idx]) - returns[idx]) ** 2).mean()
+            optimizer.zero_grad()
+            (pg + v_loss).backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm)
+            optimizer.step()
+            with torch.no_grad():
+                kls.append(((ratio - 1) - log_ratio).mean().item())
+    kl = float(np.mean(kls))
+    # Adaptive step size on the measured KL (as rsl-rl does): keeps updates stable without tuning the rate.
+    for group in optimizer.param_groups:
+        if kl > 2.0 * config.target_kl:
+            group["lr"] = max(group["lr"] / 1.5, 1e-5)
+        elif kl < 0.5 * config.target_kl:
+            group["lr"] = min(group["lr"] * 1.5, 1e-3)
+    return {"kl": kl, "lr": optimizer.param_groups[0]["lr"], "value_loss": v_loss.item()}
+
+
+# ---------------------------------------------------------------- the run
+
+
+def export_policy(policy: ActorCritic, path: Path, extra: dict) -> None:
+    tmp = path.with_name(path.name + ".part")
+    torch.save({"model": policy.state_dict(), "policy": policy.config(), **extra}, tmp)
+    tmp.replace(path)
+
+
+def load_policy(path) -> tuple[ActorCritic, dict]:
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = data["policy"]
+    policy = ActorCritic(cfg["obs_size"], cfg["act_size"], cfg["hidden"])
+    policy.load_state_dict(data["model"])
+    policy.eval()
+    return policy, data
+
+
+def train(config: TrainConfig, run_dir: Path, hours: float | None = None) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    policy = ActorCritic(TrackingEnv.OBS_SIZE, TrackingEnv.ACT_SIZE, config.hidden, config.init_log_std)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
+    state = {"epoch": 0, "samples": 0, "seconds": 0.0, "assist": config.assist_start, "fall_rate": 10.0,
+             "restarts": 0}
+    checkpoint = run_dir / "checkpoint.pt"
+    if checkpoint.exists():
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        policy.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        state = saved["state"]
+        state["restarts"] += 1
+        print(f"resumed from {checkpoint}: epoch {state['epoch']}, {state['samples']:,} samples, "
+              f"assist {state['assist']:.3f}", flush=True)
+    (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
+    pool = WorkerPool(config, seed=config.seed + 7919 * state["restarts"])
+    pool.set_assist(state["assist"])
+    obs = torch.from_numpy(pool.reset())
+    num_envs = config.workers * config.envs_per_worker
+    log_path = run_dir / "progress.csv"
+    new_log = not log_path.exists()
+    log_file = log_path.open("a", newline="")
+    log = csv.writer(log_file)
+    if new_log:
+        log.writerow(["epoch", "samples", "hours", "reward", "falls_per_10s", "assist", "assist_force_mean",
+                      "assist_force_max", "kl", "lr", "value_loss", "samples_per_s"])
+    started = time.time()
+    last_save = started
+    base_seconds = state["seconds"]
+    try:
+        while state["samples"] < config.total_samples:
+            if hours is not None and time.time() - started > hours * 3600:
+                break
+            epoch_start = time.time()
+            buf_obs, buf_act, buf_logp, buf_rew, buf_done, buf_val = [], [], [], [], [], []
+            falls = 0
+            forces = []
+            for _ in range(config.steps_per_epoch):
+                with torch.no_grad():
+                    dist = policy.distribution(obs)
+                    action = dist.sample()
+                    buf_logp.append(dist.log_prob(action).sum(-1))
+                    buf_val.append(policy.value(obs))
+                next_obs, reward, term, trunc, final_obs, assist_force = pool.step(action.numpy())
+                reward = torch.from_numpy(reward)
+                if trunc.any():  # a time limit is not a failure: bootstrap from where the episode was cut
+                    done_rows = np.flatnonzero(term | trunc)
+                    cut = torch.from_numpy(trunc[done_rows])
+                    with torch.no_grad():
+                        v_final = policy.value(torch.from_numpy(final_obs))
+                    reward[torch.from_numpy(done_rows[cut.numpy()])] += config.gamma * v_final[cut]
+                buf_obs.append(obs)
+                buf_act.append(action)
+                buf_rew.append(reward)
+                buf_done.append(torch.from_numpy((term | trunc).astype(np.float32)))
+                falls += int(term.sum())
+                forces.append(assist_force)
+                obs = torch.from_numpy(next_obs)
+            with torch.no_grad():
+                last_value = policy.value(obs)
+            values = torch.stack(buf_val)
+            adv, returns = gae(torch.stack(buf_rew), values, torch.stack(buf_done), last_value, config.gamma,
+                               config.lam)
+            flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
+            all_obs = flat(torch.stack(buf_obs))
+            stats = ppo_update(policy, optimizer, (all_obs, flat(torch.stack(buf_act)), flat(torch.stack(buf_logp)),
+                                                   flat(adv), flat(returns)), config)
+            policy.norm.update(all_obs)
+
+            samples = config.steps_per_epoch * num_envs
+            state["epoch"] += 1
+            state["samples"] += samples
+            state["seconds"] = base_seconds + time.time() - started
+            fall_rate = falls / samples * 300.0
+            state["fall_rate"] = 0.9 * state["fall_rate"] + 0.1 * fall_rate
+            if state["fall_rate"] < config.assist_lower_below and state["assist"] > 0:
+                state["assist"] = max(0.0, state["assist"] - config.assist_step)
+            elif state["fall_rate"] > config.assist_raise_above and state["assist"] < 1:
+                state["assist"] = min(1.0, state["assist"] + config.assist_step)
+            pool.set_assist(state["assist"])
+            forces = np.concatenate(forces)
+            log.writerow([state["epoch"], state["samples"], round(state["seconds"] / 3600, 4),
+                          round(float(torch.stack(buf_rew).mean()), 4), round(fall_rate, 3), round(state["assist"], 3),
+                          round(float(forces.mean()), 1), round(float(forces.max()), 1), round(stats["kl"], 5),
+                          f"{stats['lr']:.2e}", round(stats["value_loss"], 4),
+                          round(samples / (time.time() - epoch_start))])
+            log_file.flush()
+            if state["epoch"] % 10 == 0:
+                print(f"epoch {state['epoch']} samples {state['samples']:,} reward {torch.stack(buf_rew).mean():.3f} "
+                      f"falls/10s {fall_rate:.2f} assist {state['assist']:.3f} force {forces.mean():.0f} N", flush=True)
+            if state["epoch"] % config.refresh_clips_every == 0:
+                pool.refresh()
+                obs = torch.from_numpy(pool.reset())
+            if time.time() - last_save > config.checkpoint_minutes * 60:
+                _save(policy, optimizer, state, config, run_dir)
+                last_save = time.time()
+    finally:
+        _save(policy, optimizer, state, config, run_dir)
+        log_file.close()
+        pool.close()
+
+
+def _save(policy, optimizer, state, config, run_dir: Path) -> None:
+    tmp = run_dir / "checkpoint.pt.part"
+    torch.save({"model": policy.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, tmp)
+    tmp.replace(run_dir / "checkpoint.pt")
+    export_policy(policy, run_dir / "policy.pt", {
+        "env": {"action_scale": ACTION_SCALE},
+        "assist": float(state["assist"]), "samples": int(state["samples"]),
+        "hours": round(state["seconds"] / 3600, 3), "train_config": json.dumps(asdict(config))})
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trace_pace_addon train pace", description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", required=True, help="JSON training config (configs/pace_tracker.json)")
+    p.add_argument("--run", required=True, help="run folder: checkpoint, progress.csv, policy.pt (resumed)")
+    p.add_argument("--hours", type=float, default=None, help="stop after this many hours of wall time")
+    args = p.parse_args(argv)
+    train(TrainConfig.load(args.config), Path(args.run), args.hours)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
