@@ -42,7 +42,7 @@ def run_one(setting: dict) -> dict:
     import tempfile
 
     import torch
-    from trace_pace_addon.trace.planner import plan_trace
+    from trace_pace_addon.pipeline import plan
 
     torch.set_num_threads(setting["threads"])
     weights = setting.get("weights")
@@ -59,11 +59,11 @@ def run_one(setting: dict) -> dict:
     scene = bench_scene()
     options = {"samples": 20, "steps": setting["steps"], "guidance_mode": setting.get("mode", "clean"),
                "through_denoiser": setting.get("through_denoiser", True), "selection": setting.get("selection", "joint")}
-    plan_trace(scene, weights=weights, options={**options, "steps": 2})  # warm-up (model load, allocator)
+    plan(scene, "trace", planner_options={**options, "weights": weights, "steps": 2})  # warm-up (model load, allocator)
     times = []
     for _ in range(setting["repeat"]):
         t0 = time.perf_counter()
-        pos, _, extras = plan_trace(scene, weights=weights, options=options)
+        pos = plan(scene, "trace", planner_options={**options, "weights": weights}).plan_positions
         times.append(time.perf_counter() - t0)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {**setting, "seconds": min(times), "all_seconds": times, "peak_rss_mb": peak_mb, "shape": list(pos.shape)}

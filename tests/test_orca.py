@@ -1,7 +1,9 @@
 import numpy as np
 import pytest
 
-from trace_pace_addon.orca import ccw, plan_orca
+from trace_pace_addon import loop
+from trace_pace_addon.orca import OrcaPlanner, ccw, plan_orca
+from trace_pace_addon.plan_follower import PlanFollower
 from trace_pace_addon.progress import Cancelled, Progress
 from trace_pace_addon.scene import CrowdScene
 
@@ -58,6 +60,24 @@ def test_stays_inside_walkable_area():
     scene = _scene([{"id": "a", "position": [0, 0], "heading": 0.5, "speed": 1.5}], duration=5.0, walkable=[walk])
     pos, _ = plan_orca(scene)
     assert (np.abs(pos[0, :, 1]) <= 1.0 - 0.3 + 0.02).all() and (pos[0, :, 0] <= 6.0 - 0.3 + 0.02).all()
+
+
+def test_replanned_every_two_seconds_it_continues_from_the_executed_state():
+    scene = _scene([{"id": "a", "position": [-5, 0.3], "speed": 1.3,
+                     "waypoints": [{"position": [0, 5]}, {"position": [5, 0], "time": 14.0}]},
+                    {"id": "b", "position": [5, -5], "waypoints": [{"position": [-5, 5]}]}],
+                   duration=16.0, obstacles=[{"polygon": WALL}])
+    once, _ = plan_orca(scene)
+    # planning the whole scene, the loop plans once and executes it all: the one-shot numbers
+    np.testing.assert_allclose(loop.run(scene, OrcaPlanner(), PlanFollower()).plan_positions, once, atol=1e-5)
+    done = loop.execute(scene, OrcaPlanner(horizon=5.2), PlanFollower())
+    pos = done.state.positions
+    np.testing.assert_allclose(pos[:, :21], once[:, :21], atol=1e-9)  # the first 2 s are the same simulation
+    # each replan starts where the executed path ends, at its last velocity, heading for the first unreached
+    # waypoint at the time left: it goes on as the one-shot simulation (starting at rest instead: 1 cm off)
+    np.testing.assert_allclose(pos, once, atol=1e-3)
+    assert done.state.next_waypoints() == [2, 1]
+    assert 13.0 <= done.state.reached[0][1] <= 14.6  # the timed waypoint (14 s) on time
 
 
 def test_ccw_orders_clockwise_polygons():

@@ -1,11 +1,14 @@
-"""plan_trace on CrowdScenes with a small untrained network saved like the bundled weights: the
-missing-weights error, replanning past one horizon, seeding, histories and the objectives a scene asks for."""
+"""TracePlanner in the replanning loop on CrowdScenes with a small untrained network saved like the bundled
+weights: the missing-weights error, replanning past one horizon, seeding, histories and the objectives a
+scene asks for."""
 
 import numpy as np
 import pytest
 import torch
 
-from trace_pace_addon import maps
+from trace_pace_addon import loop, maps
+from trace_pace_addon.crowd_state import CrowdState
+from trace_pace_addon.plan_follower import PlanFollower
 from trace_pace_addon.scene import CrowdScene
 from trace_pace_addon.trace import planner as P
 from trace_pace_addon.trace.config import ModelConfig, TraceConfig
@@ -46,15 +49,21 @@ def scene(duration=8.0, **guidance):
     })
 
 
+def plan_trace(scene, weights=None, options=None):
+    """Executed positions (N, T, 2), headings (N, T) and extras of TRACE plans replanned every 2 s."""
+    result = loop.run(scene, P.TracePlanner(weights, options), PlanFollower())
+    return result.plan_positions, result.plan_headings, result.extras
+
+
 def test_missing_weights_names_the_file(tmp_path):
     missing = tmp_path / "nothing_here.pt"
     with pytest.raises(FileNotFoundError, match="nothing_here.pt"):
-        P.plan_trace(scene(), weights=missing)
+        plan_trace(scene(), weights=missing)
 
 
 def test_plans_past_one_horizon_by_replanning_and_is_seeded(weights):
     opts = {"samples": 2, "steps": 3}
-    pos, head, extras = P.plan_trace(scene(), weights=weights, options=opts)
+    pos, head, extras = plan_trace(scene(), weights=weights, options=opts)
     assert pos.shape == (3, 81, 2) and head.shape == (3, 81)
     np.testing.assert_allclose(pos[:, 0], [[0, 0], [2, 3], [-2, -2]], atol=1e-6)
     assert np.isfinite(pos).all() and np.isfinite(head).all()
@@ -62,20 +71,20 @@ def test_plans_past_one_horizon_by_replanning_and_is_seeded(weights):
     assert {"trace_loss_agent_avoidance", "trace_loss_obstacle_avoidance", "trace_loss_social_groups"} <= set(extras)
     steps = np.linalg.norm(np.diff(pos, axis=1), axis=-1)
     assert steps.max() < 0.6  # no jumps at the replanning seams (< 6 m/s)
-    again, _, _ = P.plan_trace(scene(), weights=weights, options=opts)
+    again, _, _ = plan_trace(scene(), weights=weights, options=opts)
     np.testing.assert_array_equal(pos, again)
     other = scene()
     other.seed = 6
-    assert not np.allclose(P.plan_trace(other, weights=weights, options=opts)[0], pos)
+    assert not np.allclose(plan_trace(other, weights=weights, options=opts)[0], pos)
 
 
 def test_option_checks(weights):
     with pytest.raises(ValueError, match="unknown option"):
-        P.plan_trace(scene(), weights=weights, options={"sample": 3})
+        plan_trace(scene(), weights=weights, options={"sample": 3})
     with pytest.raises(ValueError, match="guidance mode"):
-        P.plan_trace(scene(), weights=weights, options={"guidance_mode": "loud", "samples": 1, "steps": 2})
+        plan_trace(scene(), weights=weights, options={"guidance_mode": "loud", "samples": 1, "steps": 2})
     with pytest.raises(ValueError, match="selection"):
-        P.plan_trace(scene(), weights=weights, options={"selection": "best", "samples": 1, "steps": 2})
+        plan_trace(scene(), weights=weights, options={"selection": "best", "samples": 1, "steps": 2})
     # the command line passes the choice through
     from trace_pace_addon.cli import build_parser, planner_options
     args = build_parser().parse_args(["plan", "s.json", "--planner", "trace", "--out", "r.npz", "--selection", "scene"])
@@ -84,7 +93,7 @@ def test_option_checks(weights):
 
 def test_histories_synthesised_or_taken_from_past():
     s = scene()
-    tracks = P.Tracks.from_scene(s, 31, 0.1)
+    tracks = P.Tracks.of(CrowdState.start(s), 31)
     assert tracks.available.all(axis=1)[[0, 2]].all()  # synthesised constant velocity
     np.testing.assert_allclose(tracks.points[0, -1], [0, 0])
     np.testing.assert_allclose(tracks.points[0, -11], [-1.2, 0], atol=1e-9)  # 1 s back at 1.2 m/s
@@ -159,7 +168,7 @@ def _stops_at_last_waypoint():
     for seed in (1, 2):
         s = CrowdScene.from_dict({"version": 1, "duration": 10.0, "seed": seed, "agents": [
             {"id": "a", "position": [0, 0], "heading": 0.0, "speed": 1.2, "waypoints": [{"position": [3, 0]}]}]})
-        pos, _, _ = P.plan_trace(s, options={"samples": 20, "steps": 10})  # the defaults (with 8, one seed in 6 walks off)
+        pos, _, _ = plan_trace(s, options={"samples": 20, "steps": 10})  # the defaults (with 8, one seed in 6 walks off)
         last = pos[0, -31:]  # the last 3 s: at the waypoint (arrival may be late with an under-trained model)
         assert np.linalg.norm(last - [3, 0], axis=-1).max() < 0.5
         final = pos[0, -11:]  # the last second: standing on it

@@ -78,11 +78,11 @@ def test_training_lowers_the_loss_resumes_and_exports(caches, tmp_path):
     assert "resumed from" in log and (tmp_path / "run" / "loss_curve.png").stat().st_size > 0
     for name in ("trace.pt", "config.json", "command.txt", "train_log.txt", "loss_curve.png"):
         assert (tmp_path / "assets" / name).is_file()
+    from trace_pace_addon.pipeline import plan
     from trace_pace_addon.scene import CrowdScene
-    from trace_pace_addon.trace.planner import plan_trace
     scene = CrowdScene.from_dict({"version": 1, "duration": 1.0, "agents": [{"id": "a", "position": [0, 0]}]})
-    pos, head, _ = plan_trace(scene, weights=tmp_path / "assets" / "trace.pt", options={"samples": 2, "steps": 2})
-    assert pos.shape == (1, 11, 2)
+    result = plan(scene, "trace", planner_options={"weights": tmp_path / "assets" / "trace.pt", "samples": 2, "steps": 2})
+    assert result.plan_positions.shape == (1, 11, 2)
 
 
 def test_fine_tuning_starts_from_given_weights_and_keeps_their_normalisation(caches, tmp_path):

@@ -39,7 +39,7 @@ class TerminalProgress:
 
 
 def planner_options(args) -> dict:
-    """The TRACE options given on a command line (see add_trace_options), as plan_trace's options dict."""
+    """The TRACE options given on a command line (see add_trace_options), as the TracePlanner's options dict."""
     options = {}
     for key in ("samples", "guidance_weight_cfg", "steps", "guidance_mode", "selection", "weights"):
         value = getattr(args, key, None)

@@ -12,6 +12,9 @@ for the visible node (or the goal itself) that minimises the remaining path leng
 Obstacles are RVO2 polygon obstacles (counter-clockwise). A walkable area is given to RVO2 as its
 boundary: each walkable polygon's outline clockwise (RVO2's "negative" obstacle that keeps agents inside)
 and its holes counter-clockwise, so agents stay on the walkable area without building its complement.
+
+As a planner of the replanning loop (`OrcaPlanner`) it simulates from the state's present: agents start
+where the executed history ends, with its last velocity, heading for their first unreached waypoint.
 """
 from __future__ import annotations
 
@@ -20,10 +23,10 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .crowd_state import PLAN_DT, CrowdState, Plan
 from .progress import Progress, ensure
 from .scene import CrowdScene
 
-PLAN_DT = 0.1
 SIM_HZ = 60
 ARRIVE_RADIUS = 0.4  # advance to the next waypoint inside this distance
 STOP_RADIUS = 0.05  # at the last waypoint, stand still inside this distance
@@ -129,11 +132,11 @@ class _Roadmap:
 class _Steering:
     """Per-agent waypoint following: which waypoint is active and the preferred velocity toward it."""
 
-    def __init__(self, scene: CrowdScene, max_speeds: np.ndarray, roadmap: Optional[_Roadmap]):
+    def __init__(self, scene: CrowdScene, max_speeds: np.ndarray, roadmap: Optional[_Roadmap], active: list[int]):
         self.agents = scene.agents
         self.max_speeds = max_speeds
         self.roadmap = roadmap
-        self.active = [0] * len(scene.agents)
+        self.active = list(active)
         self.heading_for = [None] * len(scene.agents)  # roadmap target, refreshed every planner frame
 
     def refresh_targets(self, positions: np.ndarray) -> None:
@@ -186,40 +189,59 @@ class _Steering:
         return float(min(length / left, self.max_speeds[i]))
 
 
+class OrcaPlanner:
+    """ORCA from the state's present to the end of the scene, or for `horizon` seconds when given (so that
+    the loop replans it, e.g. from a physics follower's state)."""
+    name = "orca"
+
+    def __init__(self, horizon: Optional[float] = None):
+        self.horizon = horizon
+
+    def plan(self, state: CrowdState, progress: Optional[Progress] = None) -> Plan:
+        import rvo2
+
+        progress = ensure(progress)
+        scene = state.scene
+        left = int(round(scene.duration / PLAN_DT)) - state.steps
+        steps = left if self.horizon is None else min(left, int(round(self.horizon / PLAN_DT)))
+        substeps = int(round(PLAN_DT * SIM_HZ))
+        sim = rvo2.PyRVOSimulator(1.0 / SIM_HZ, NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST,
+                                  0.3, MIN_MAX_SPEED)
+        max_speeds = np.array([max(MIN_MAX_SPEED, 1.5 * a.speed) for a in scene.agents])
+        current = state.positions[:, -1].copy()
+        for a, vmax, p, v in zip(scene.agents, max_speeds, current, state.step_velocities()):
+            sim.addAgent(tuple(map(float, p)), NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON,
+                         TIME_HORIZON_OBST, float(a.body.radius), float(vmax), tuple(map(float, v)))
+        add_obstacles(sim, [o.polygon for o in scene.obstacles], scene.walkable)
+
+        roadmap = None
+        if scene.obstacles or scene.walkable:
+            roadmap = _Roadmap(sim, [o.polygon for o in scene.obstacles], scene.walkable, float(scene.radii().max()))
+        # the state's first unreached waypoint; past the last one, the last one (ORCA stands on it)
+        active = [min(k, max(len(a.waypoints) - 1, 0)) for k, a in zip(state.next_waypoints(), scene.agents)]
+        steering = _Steering(scene, max_speeds, roadmap, active)
+        n = len(scene.agents)
+        pos = np.zeros((n, steps, 2))
+        vel = np.zeros((n, steps, 2))
+        for f in range(steps):
+            steering.refresh_targets(current)
+            for s in range(substeps):
+                now = state.time + (f * substeps + s) / SIM_HZ
+                for i in range(n):
+                    sim.setAgentPrefVelocity(i, steering.preferred_velocity(i, current[i], now))
+                sim.doStep()
+                current = np.array([sim.getAgentPosition(i) for i in range(n)])
+            pos[:, f] = current
+            vel[:, f] = [sim.getAgentVelocity(i) for i in range(n)]
+            if (f + 1) % 10 == 0 or f == steps - 1:
+                progress.report((f + 1) / steps, f"ORCA {state.time + (f + 1) * PLAN_DT:.1f} / {scene.duration:.1f} s")
+        return Plan(positions=pos, headings=headings_from_velocities(vel, state.headings[:, -1]), dt=PLAN_DT,
+                    speeds=np.linalg.norm(vel, axis=-1))
+
+
 def plan_orca(scene: CrowdScene, progress: Optional[Progress] = None) -> tuple[np.ndarray, np.ndarray]:
-    """Plan every agent with ORCA. Returns positions (N, T, 2) and headings (N, T) at 10 Hz, T includes t = 0."""
-    import rvo2
-
-    progress = ensure(progress)
-    frames = int(round(scene.duration / PLAN_DT)) + 1
-    substeps = int(round(PLAN_DT * SIM_HZ))
-    sim = rvo2.PyRVOSimulator(1.0 / SIM_HZ, NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST,
-                              0.3, MIN_MAX_SPEED)
-    max_speeds = np.array([max(MIN_MAX_SPEED, 1.5 * a.speed) for a in scene.agents])
-    for a, vmax in zip(scene.agents, max_speeds):
-        sim.addAgent(tuple(map(float, a.position)), NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON,
-                     TIME_HORIZON_OBST, float(a.body.radius), float(vmax), (0.0, 0.0))
-    add_obstacles(sim, [o.polygon for o in scene.obstacles], scene.walkable)
-
-    roadmap = None
-    if scene.obstacles or scene.walkable:
-        roadmap = _Roadmap(sim, [o.polygon for o in scene.obstacles], scene.walkable, float(scene.radii().max()))
-    steering = _Steering(scene, max_speeds, roadmap)
-    n = len(scene.agents)
-    pos = np.zeros((n, frames, 2))
-    vel = np.zeros((n, frames, 2))
-    pos[:, 0] = scene.positions()
-    current = pos[:, 0].copy()
-    for f in range(1, frames):
-        steering.refresh_targets(current)
-        for s in range(substeps):
-            now = ((f - 1) * substeps + s) / SIM_HZ
-            for i in range(n):
-                sim.setAgentPrefVelocity(i, steering.preferred_velocity(i, current[i], now))
-            sim.doStep()
-            current = np.array([sim.getAgentPosition(i) for i in range(n)])
-        pos[:, f] = current
-        vel[:, f] = [sim.getAgentVelocity(i) for i in range(n)]
-        if f % 10 == 0 or f == frames - 1:
-            progress.report(f / (frames - 1), f"ORCA {f * PLAN_DT:.1f} / {scene.duration:.1f} s")
-    return pos, headings_from_velocities(vel, scene.headings())
+    """Plan every agent with ORCA in one go. Returns positions (N, T, 2) and headings (N, T) at 10 Hz, T
+    includes t = 0."""
+    state = CrowdState.start(scene)
+    plan = OrcaPlanner().plan(state, progress)
+    return np.concatenate([state.positions, plan.positions], 1), np.concatenate([state.headings, plan.headings], 1)

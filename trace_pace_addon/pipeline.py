@@ -16,31 +16,37 @@ from .scene import CrowdScene
 
 PLANNERS = ("orca", "trace")
 MOTIONS = ("none", "kinematic")
-PLAN_DT = 0.1
 
 
 class PipelineError(RuntimeError):
     """A stage could not run (missing weights, unknown planner); the message says what to do."""
 
 
-def plan(scene: CrowdScene, planner: str = "orca", progress: Optional[Progress] = None,
-         planner_options: Optional[dict] = None) -> CrowdResult:
-    progress = ensure(progress)
+def make_planner(planner: str = "orca", planner_options: Optional[dict] = None):
+    """The loop planner called `planner`, with its options (see trace.planner.DEFAULTS)."""
     options = dict(planner_options or {})
-    extras: dict = {}
     if planner == "orca":
         if options:
             raise PipelineError(f"the ORCA planner takes no options, got {', '.join(sorted(options))}")
-        from .orca import plan_orca
-        positions, headings = plan_orca(scene, progress=progress)
-    elif planner == "trace":
-        from .trace.planner import plan_trace
-        positions, headings, extras = plan_trace(scene, progress=progress, options=options)
-    else:
-        raise PipelineError(f"planner: unknown planner {planner!r} (choose from {', '.join(PLANNERS)})")
+        from .orca import OrcaPlanner
+        return OrcaPlanner()
+    if planner == "trace":
+        from .trace.planner import TracePlanner
+        return TracePlanner(options=options)
+    raise PipelineError(f"planner: unknown planner {planner!r} (choose from {', '.join(PLANNERS)})")
+
+
+def plan(scene: CrowdScene, planner: str = "orca", progress: Optional[Progress] = None,
+         planner_options: Optional[dict] = None) -> CrowdResult:
+    """Every agent's path, planned and replanned every 2 s by the replanning loop and executed as planned
+    (ORCA plans the whole scene in one go: a reactive simulator needs no replanning on its own plans)."""
+    from .loop import run
+    from .plan_follower import PlanFollower
+
+    progress = ensure(progress)
+    result = run(scene, make_planner(planner, planner_options), PlanFollower(), progress=progress)
     progress.report(1.0, "planned")
-    return CrowdResult(agent_ids=scene.agent_ids, plan_dt=PLAN_DT, plan_positions=positions,
-                       plan_headings=headings, planner=planner, seed=scene.seed, extras=extras)
+    return result
 
 
 def animate(scene: CrowdScene, result: CrowdResult, motion: str = "kinematic",

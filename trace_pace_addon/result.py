@@ -14,6 +14,7 @@ import numpy as np
 RESULT_VERSION = 1
 MOTION_KEYS = ("fps", "joint_names", "root_positions", "joint_quaternions", "joint_positions", "body_shapes")
 OPTIONAL_MOTION_KEYS = ("foot_contacts",)  # (N, F, 4) contact flags, when the motion stage gives them
+MOTION_FRAME_KEYS = ("root_positions", "joint_quaternions", "joint_positions", "foot_contacts")  # (N, F, ...)
 
 
 class ResultError(ValueError):

@@ -1,2 +1,2 @@
 """TRACE: guided trajectory diffusion (config, model, diffusion, guidance, sampler, dataset, train, planner,
-evaluate). `planner.plan_trace` is the entry point for planning a CrowdScene."""
+evaluate). `planner.TracePlanner` plans a CrowdScene in the replanning loop (`trace_pace_addon.loop`)."""

@@ -1,9 +1,10 @@
-"""TRACE as a CrowdScene planner: `plan_trace(scene) -> (positions (N, T, 2), headings (N, T), extras)`.
+"""TRACE as a CrowdScene planner for the replanning loop: `TracePlanner(...).plan(state) -> Plan`.
 
-Every agent is planned jointly (all agents x samples in one batch). Scenes longer than one 5.2 s horizon
-are planned in chunks: each plan is executed for 2 s, then the scene is replanned from the planned
-state, with the executed motion becoming the new history. Waypoints: an agent's first unreached one is
-its target (timed and within the horizon: the at-time loss; untimed and within reach: the any-time
+Every agent is planned jointly (all agents x samples in one batch), one 5.2 s horizon from the state's
+present; the loop (`loop.py`) executes 2 s of it and replans from the executed state, whose motion
+becomes the new history (before t = 0 the history is the scene's `past`, or walking at the preferred
+speed). Waypoints: an agent's first unreached one (`CrowdState.next_waypoints`) is its target (timed
+and within the horizon: the at-time loss; untimed and within reach: the any-time
 loss; otherwise the global-waypoint progress loss, plus, a change from the reference, the any-time loss
 on the point one horizon along the straight line to it, which keeps far-goal progress from drifting
 sideways: on the demo scene it halved the mean distance of plan ends to the last waypoints, 4.1 -> 2.3 m).
@@ -43,7 +44,8 @@ import numpy as np
 import torch
 
 from .. import maps
-from ..progress import Progress, ensure
+from ..crowd_state import REACHED, CrowdState, Plan
+from ..progress import Progress
 from ..scene import CrowdScene
 from . import guidance as G
 from .config import TraceConfig
@@ -53,10 +55,8 @@ from .sampler import Context, SamplerOptions, sample
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "trace"
 DEFAULT_WEIGHTS_FILE = ASSETS / "trace.pt"
-REPLAN_STEPS = 20  # execute 2 s of each plan
 NEIGHBOUR_RADIUS = 15.0
 MAX_NEIGHBOURS = 16
-REACHED = 0.5  # metres: a waypoint counts as reached once the path came this close
 HOLD_RADIUS = 1.0  # metres: within this of its final waypoint a plan settles onto it and stops
 PASS_RADIUS = 3.0  # metres: a plan passing its final waypoint this close and walking away stops at its closest approach
 PASS_AWAY = 0.5  # metres it must draw away after the closest approach to count as passing
@@ -117,11 +117,13 @@ class Tracks:
     speed: np.ndarray  # (N,) current speed
 
     @classmethod
-    def from_scene(cls, scene: CrowdScene, frames: int, dt: float) -> "Tracks":
+    def of(cls, state: CrowdState, frames: int) -> "Tracks":
+        """The state's executed frames after t = 0, preceded by `frames` frames up to t = 0: an agent's
+        past, else walking along its heading at its preferred speed."""
+        scene, dt = state.scene, state.dt
         n = len(scene.agents)
         pts, hd = np.zeros((n, frames, 2)), np.zeros((n, frames))
         av = np.zeros((n, frames), dtype=bool)
-        speed = np.zeros(n)
         for i, a in enumerate(scene.agents):
             if a.past is not None and len(a.past) >= 2:
                 past = np.asarray(a.past[-frames:], dtype=np.float64)
@@ -129,18 +131,13 @@ class Tracks:
                 pts[i, -k:], av[i, -k:] = past, True
                 pts[i, :-k] = past[0]
                 hd[i] = _headings_along(pts[i], a.heading)
-                speed[i] = np.linalg.norm(past[-1] - past[-2]) / dt
             else:  # constant velocity along the heading at the preferred speed
                 back = (frames - 1 - np.arange(frames))[:, None] * dt * a.speed
                 pts[i] = np.asarray(a.position) - back * [math.cos(a.heading), math.sin(a.heading)]
-                hd[i], av[i], speed[i] = a.heading, True, a.speed
-        return cls(pts, hd, av, speed)
-
-    def extend(self, positions: np.ndarray, headings: np.ndarray, speed: np.ndarray) -> None:
-        self.points = np.concatenate([self.points, positions], 1)
-        self.headings = np.concatenate([self.headings, headings], 1)
-        self.available = np.concatenate([self.available, np.ones(positions.shape[:2], dtype=bool)], 1)
-        self.speed = speed
+                hd[i], av[i] = a.heading, True
+        executed = state.positions[:, 1:]
+        return cls(np.concatenate([pts, executed], 1), np.concatenate([hd, state.headings[:, 1:]], 1),
+                   np.concatenate([av, np.ones(executed.shape[:2], dtype=bool)], 1), state.speeds)
 
 
 def _headings_along(points: np.ndarray, current: float) -> np.ndarray:
@@ -285,56 +282,58 @@ def sampler_options(options: dict) -> SamplerOptions:
                           selection=str(o["selection"]))
 
 
-def plan_trace(scene: CrowdScene, progress: Optional[Progress] = None, weights: Optional[str | Path] = None,
-               options: Optional[dict] = None) -> tuple[np.ndarray, np.ndarray, dict]:
-    """Plan every agent of `scene` with guided TRACE sampling; positions (N, T, 2) and headings (N, T) at
-    10 Hz from t = 0 to the scene's duration, plus per-plan losses and chosen samples in `extras`."""
-    progress = ensure(progress)
-    options = dict(options or {})
-    weights = options.pop("weights", None) or weights
-    value_fn = options.pop("value_fn", None)
-    sopts = sampler_options(options)
-    model, cfg = load_model(weights)
-    dt, horizon = cfg.model.dt, cfg.model.horizon
-    schedule = Schedule(cfg.diffusion.steps, cfg.diffusion.cosine_s, cfg.diffusion.max_beta, min(sopts.steps, cfg.diffusion.steps))
-    raster = maps.WorldRaster.from_scene(scene)
-    total = int(round(scene.duration / dt))
-    tracks = Tracks.from_scene(scene, cfg.model.history_frames, dt)
-    extent = np.repeat(2 * scene.radii()[:, None], 2, 1)
-    reached = [0] * len(scene.agents)
-    out_pos, out_head = [tracks.points[:, -1:]], [tracks.headings[:, -1:]]
-    chosen, losses = [], []
-    done, chunk = 0, 0
-    chunks = 1 + max(0, math.ceil((total - horizon) / REPLAN_STEPS))
-    generator = torch.Generator().manual_seed(scene.seed)
-    while done < total:
-        keep = total - done if total - done <= horizon else REPLAN_STEPS
-        ctx = build_context(tracks, extent, raster, cfg.model.history_frames, dt)
-        objectives = [] if sopts.mode == "none" else scene_objectives(
-            scene, raster, tracks.points[:, -1], done * dt, reached, horizon, dt, generator, value_fn,
-            len(schedule.timesteps))
+@dataclass
+class _RunMemory:
+    """What the plans of one run share: the scene's raster, the guidance's random generator (one stream over
+    every replan, so a run is seeded as a whole) and how many plans came before (each plan's sampling seed)."""
+    raster: maps.WorldRaster
+    generator: torch.Generator
+    plans: int = 0
+
+
+class TracePlanner:
+    """Guided TRACE sampling of every agent's next horizon (5.2 s at 10 Hz) from the loop's state.
+
+    `options`: DEFAULTS' keys, plus "weights" (a weights file; or the `weights` argument) and "value_fn" (a
+    value-function guidance). Each Plan's extras: the chosen sample per agent and every objective's loss
+    per sample (`trace_chosen_sample` (N,), `trace_loss_<name>` (N, S))."""
+    name = "trace"
+
+    def __init__(self, weights: Optional[str | Path] = None, options: Optional[dict] = None):
+        options = dict(options or {})
+        weights = options.pop("weights", None) or weights
+        self.value_fn = options.pop("value_fn", None)
+        self.options = sampler_options(options)
+        self.model, self.cfg = load_model(weights)
+        d = self.cfg.diffusion
+        self.schedule = Schedule(d.steps, d.cosine_s, d.max_beta, min(self.options.steps, d.steps))
+
+    def plan(self, state: CrowdState, progress: Optional[Progress] = None) -> Plan:
+        scene, model_cfg = state.scene, self.cfg.model
+        dt, horizon = model_cfg.dt, model_cfg.horizon
+        if abs(state.dt - dt) > 1e-9:
+            raise ValueError(f"TRACE planner: the weights plan at {dt} s steps, the state is at {state.dt} s")
+        memory = state.planner_state if isinstance(state.planner_state, _RunMemory) else _RunMemory(
+            maps.WorldRaster.from_scene(scene), torch.Generator().manual_seed(scene.seed))
+        tracks = Tracks.of(state, model_cfg.history_frames)
+        extent = np.repeat(2 * scene.radii()[:, None], 2, 1)
+        reached = state.next_waypoints()
+        ctx = build_context(tracks, extent, memory.raster, model_cfg.history_frames, dt)
+        guided = self.options.mode != "none"
+        objectives = scene_objectives(scene, memory.raster, tracks.points[:, -1], state.time, reached, horizon, dt,
+                                      memory.generator, self.value_fn, len(self.schedule.timesteps)) if guided else []
         stops = FinalStops(scene, reached, tracks.points[:, -1], tracks.headings[:, -1], dt)
-        use_stops = scene.guidance.waypoints and sopts.mode != "none"
-        result = sample(model, schedule, ctx, objectives, sopts, seed=scene.seed * 1000 + chunk,
-                        progress=progress.sub(chunk / chunks, (chunk + 1) / chunks),
-                        finalise=stops if use_stops else None)
+        use_stops = scene.guidance.waypoints and guided
+        result = sample(self.model, self.schedule, ctx, objectives, self.options, seed=scene.seed * 1000 + memory.plans,
+                        progress=progress, finalise=stops if use_stops else None)
         pos, head = result.best()
         rows = np.arange(len(pos))
-        speed = result.speeds[rows, result.chosen, keep - 1]
-        if use_stops:
-            speed = np.where(stops.held[rows, result.chosen] <= keep - 1, 0.0, speed)
-        tracks.extend(pos[:, :keep], head[:, :keep], speed)
-        _update_reached(scene, reached, pos[:, :keep])
-        out_pos.append(pos[:, :keep])
-        out_head.append(head[:, :keep])
-        chosen.append(result.chosen)
-        losses.append(result.losses)
-        done += keep
-        chunk += 1
-    extras = {"trace_chosen_sample": np.stack(chosen)}
-    for name in sorted({k for l in losses for k in l}):
-        extras[f"trace_loss_{name}"] = np.stack([l.get(name, np.zeros_like(result.positions[..., 0, 0])) for l in losses])
-    return np.concatenate(out_pos, 1), np.concatenate(out_head, 1), extras
+        speeds = result.speeds[rows, result.chosen]
+        if use_stops:  # standing still from the step the stop holds an agent
+            speeds = np.where(stops.held[rows, result.chosen][:, None] <= np.arange(horizon), 0.0, speeds)
+        extras = {"trace_chosen_sample": result.chosen, **{f"trace_loss_{k}": v for k, v in result.losses.items()}}
+        return Plan(positions=pos, headings=head, dt=dt, speeds=speeds, extras=extras,
+                    planner_state=_RunMemory(memory.raster, memory.generator, memory.plans + 1))
 
 
 class FinalStops:
@@ -409,12 +408,3 @@ def _settle_target(path: np.ndarray, goal: np.ndarray) -> Optional[np.ndarray]:
     if d[k] < PASS_RADIUS and d[k:].max() > d[k] + PASS_AWAY:
         return path[k].copy()
     return None
-
-
-def _update_reached(scene: CrowdScene, reached: list[int], executed: np.ndarray) -> None:
-    for i, a in enumerate(scene.agents):
-        while reached[i] < len(a.waypoints):
-            d = np.linalg.norm(executed[i] - np.asarray(a.waypoints[reached[i]].position), axis=-1)
-            if d.min() > REACHED:
-                break
-            reached[i] += 1

@@ -1,0 +1,124 @@
+"""The replanning loop: plan, follow part of the plan, replan from what was executed, until the scene ends.
+
+    state = CrowdState.start(scene)                       # t = 0: the scene's positions and headings
+    while state.time < scene.duration:
+        plan = planner.plan(state)                        # where everyone should go next
+        seconds = the rest of the scene if the plan reaches the scene's end, else min(replan_every, plan)
+        segment = follower.follow(plan, state, seconds)   # what was executed
+        state.advance(segment)                            # history, reached waypoints, events, follower_state
+
+The contract (data types in `crowd_state`):
+
+Planner: `name` (str, the CrowdResult's planner) and `plan(state, progress=None) -> Plan`. A plan holds
+  positions (N, T, 2) and headings (N, T) at `Plan.dt` = state.dt (10 Hz), frame k at state.time + (k + 1) dt;
+  optionally speeds (N, T); `extras`, arrays per plan that the loop stacks over plans into the result's
+  extras (a plan without a key counts as zeros there); and `planner_state`, what the planner must carry
+  to its next plan (a random generator spanning replans), which the loop puts in state.planner_state.
+  `orca.OrcaPlanner`, `trace.planner.TracePlanner`.
+
+Follower: `progress_share` (float, the part of each plan-and-follow step's progress its work takes) and
+  `follow(plan, state, seconds, progress=None) -> Segment`. It must not change the state; it returns
+  - positions (N, K, 2), headings (N, K) and speeds (N, K) of the executed root path at the plan rate,
+    K = round(seconds / plan.dt), frames at state.time + k dt for k = 1..K (a follower simulating at a
+    higher rate downsamples its own path to these instants);
+  - optionally `motion`: full-body frames at scene.fps at state.time + j / fps for j = 1..seconds * fps
+    (and j = 0 in the first segment, state.time == 0), the `result.MOTION_FRAME_KEYS` as (N, F, ...) arrays
+    that the loop concatenates over segments, the other motion keys (fps, joint names, body shapes)
+    the same in every segment; every segment has motion or none has;
+  - `events` (crowd_state.AgentEvent: agent, kind such as "fall", time, position), kept in state.events;
+  - `follower_state`: what it needs to continue from here (a simulator's state), put in
+    state.follower_state for its next call.
+  `plan_follower.PlanFollower` executes the plan itself (the open loop).
+
+Waypoints count as reached where the executed path comes within crowd_state.REACHED, so every planner
+sees the same progress through an agent's waypoints (`state.next_waypoints()`), whatever executed it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Protocol
+
+import numpy as np
+
+from .crowd_state import CrowdState, Plan, Segment
+from .progress import Progress, ensure
+from .result import MOTION_FRAME_KEYS, CrowdResult
+from .scene import CrowdScene
+
+
+class Planner(Protocol):
+    name: str
+
+    def plan(self, state: CrowdState, progress: Optional[Progress] = None) -> Plan: ...
+
+
+class Follower(Protocol):
+    progress_share: float
+
+    def follow(self, plan: Plan, state: CrowdState, seconds: float, progress: Optional[Progress] = None) -> Segment: ...
+
+
+@dataclass
+class Execution:
+    """A finished run: the final state, every plan's extras stacked (plans, ...), the joined motion."""
+    state: CrowdState
+    plan_extras: dict
+    motion: dict
+
+
+def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_every: float = 2.0,
+            progress: Optional[Progress] = None) -> Execution:
+    progress = ensure(progress)
+    state = CrowdState.start(scene)
+    total = int(round(scene.duration / state.dt))
+    every = max(1, int(round(replan_every / state.dt)))
+    extras, motions = [], []
+    while state.steps < total:
+        left = total - state.steps
+        # this step's share of the run's progress, split between planning and following
+        lo, hi = state.steps / total, (state.steps + min(every, left)) / total
+        mid = hi - (hi - lo) * follower.progress_share
+        plan = planner.plan(state, progress.sub(lo, mid))
+        if abs(plan.dt - state.dt) > 1e-9:
+            raise ValueError(f"planner {planner.name}: plans at {plan.dt} s steps, the loop runs at {state.dt} s")
+        # a plan that reaches the end of the scene is followed to the end (the TRACE planner always did)
+        keep = left if plan.steps >= left else min(every, plan.steps)
+        segment = follower.follow(plan, state, keep * state.dt, progress.sub(mid, hi))
+        if segment.positions.shape[1] != keep:
+            raise ValueError(f"follower: asked for {keep} frames, executed {segment.positions.shape[1]}")
+        state.advance(segment)
+        state.planner_state = plan.planner_state
+        extras.append(plan.extras)
+        motions.append(segment.motion)
+        progress.report(state.steps / total, f"{planner.name}: {state.time:.1f} / {scene.duration:.1f} s executed")
+    return Execution(state=state, plan_extras=_stack(extras), motion=_join(motions))
+
+
+def run(scene: CrowdScene, planner: Planner, follower: Follower, replan_every: float = 2.0,
+        progress: Optional[Progress] = None) -> CrowdResult:
+    """The executed paths (and motion, where the follower gives it) of every agent from t = 0 to the
+    scene's duration at 10 Hz, as a CrowdResult."""
+    done = execute(scene, planner, follower, replan_every, progress)
+    return CrowdResult(agent_ids=scene.agent_ids, plan_dt=done.state.dt, plan_positions=done.state.positions,
+                       plan_headings=done.state.headings, planner=planner.name, seed=scene.seed,
+                       motion=done.motion, extras=done.plan_extras)
+
+
+def _stack(per_plan: list[dict]) -> dict:
+    out = {}
+    for key in sorted({k for e in per_plan for k in e}):
+        like = next(e[key] for e in per_plan if key in e)
+        out[key] = np.stack([e[key] if key in e else np.zeros_like(like) for e in per_plan])
+    return out
+
+
+def _join(per_segment: list[dict]) -> dict:
+    if not any(per_segment):
+        return {}
+    if not all(per_segment):
+        raise ValueError("follower: motion in some segments only")
+    joined = dict(per_segment[-1])
+    for key in MOTION_FRAME_KEYS:
+        if key in joined:
+            joined[key] = np.concatenate([m[key] for m in per_segment], 1)
+    return joined
