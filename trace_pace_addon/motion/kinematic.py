@@ -274,7 +274,7 @@ def _terrain(height_at, xy):
     return np.asarray(height_at(xy.reshape(-1, 2)), dtype=float).reshape(xy.shape[:-1])
 
 
-def _resample_motion(root, quats, src_fps, fps):
+def resample_motion(root, quats, src_fps, fps):
     frames = root.shape[1]
     duration = (frames - 1) / src_fps
     count = int(round(duration * fps)) + 1
@@ -371,7 +371,7 @@ def _animate_agents(db, plan_positions, plan_headings, plan_dt, shapes, height_a
     _place_feet(joint_q, root_pos, fk, glob, ground, contacts, idle, offsets, scale, height_at)
     out_fps = float(fps)
     if out_fps != db.fps:
-        root_pos, joint_q, picked = _resample_motion(root_pos, joint_q, db.fps, out_fps)
+        root_pos, joint_q, picked = resample_motion(root_pos, joint_q, db.fps, out_fps)
         contacts = contacts[:, picked]
     if progress is not None:
         progress.report(0.9, "forward kinematics")

@@ -65,49 +65,33 @@ class EnvConfig:
     seed: int = 0
 
 
-class TrackingEnv:
-    """`reset()` -> obs; `step(actions)` -> (obs, reward, terminated, truncated, info)."""
+class Tracker:
+    """Humanoids of one world, each tracking a clip of a reference bank: observation, controls, state.
+
+    Shared by training (`TrackingEnv`) and the rollout that turns plans into motion (`follow.py`).
+    """
 
     OBS_SIZE = 1 + 6 + 6 + NUM_HINGES * 2 + 15 + NUM_HINGES + 3 + 1 + 6 + 3 + 15 + 10 + 1
     ACT_SIZE = NUM_HINGES
 
-    def __init__(self, config: EnvConfig):
-        self.config = config
-        self.rng = np.random.default_rng(config.seed)
-        n = config.num_envs
-        self.shapes = random_shapes(self.rng, n)
-        self.bank: ReferenceBank = make_bank(self.shapes, config.clips_per_body, self.rng, config.clip_seconds,
-                                             config.max_speed)
-        self.world: World = build_world(self.shapes, collide_agents=False)
+    def __init__(self, world: World, bank: ReferenceBank, shapes, assist: float = 0.0):
+        self.world, self.bank, self.shapes = world, bank, list(shapes)
+        n = world.size
         self.shape_obs = np.stack([(s.to_array() - _DEFAULT_SHAPE) / _SHAPE_SCALE for s in self.shapes])
-        self.clips_of = [np.flatnonzero(self.bank.owner == k) for k in range(n)]
         self.clip = np.zeros(n, int)
         self.frame = np.zeros(n, int)
-        self.age = np.zeros(n, int)
-        self.assist = 1.0
+        self.assist = assist
         self.last_assist_force = np.zeros(n)
 
-    def refresh_clips(self) -> None:
-        """New random paths for the same bodies."""
-        c = self.config
-        self.bank = make_bank(self.shapes, c.clips_per_body, self.rng, c.clip_seconds, c.max_speed)
-
-    # ------------------------------------------------------------ state
-
-    def _reset_envs(self, envs: np.ndarray) -> None:
+    def place(self, envs: np.ndarray, clips: np.ndarray, frames: np.ndarray) -> None:
+        """Put humanoids `envs` in their clip's reference state at `frames` (position and velocities)."""
         w, b = self.world, self.bank
-        for k in envs:
-            c = self.rng.choice(self.clips_of[k])
-            f = int(self.rng.integers(0, b.frames - 30))
-            self.clip[k], self.frame[k], self.age[k] = c, f, 0
+        for k, c, f in zip(envs, clips, frames):
+            self.clip[k], self.frame[k] = c, f
             w.set_state(k, b.root_pos[c, f], b.root_quat[c, f], b.hinges[c, f], b.root_vel[c, f],
                         b.root_angvel[c, f], b.hinge_vel[c, f])
         w.data.xfrc_applied[:] = 0.0
         mujoco.mj_forward(w.model, w.data)
-
-    def reset(self) -> np.ndarray:
-        self._reset_envs(np.arange(self.config.num_envs))
-        return self.observe()
 
     def _state(self):
         w, d = self.world, self.world.data
@@ -158,13 +142,12 @@ class TrackingEnv:
         w.data.xfrc_applied[w.bodies[:, 0], 3:] = torque
         return np.linalg.norm(force, axis=1)
 
-    def step(self, actions: np.ndarray):
+    def advance(self, actions: np.ndarray) -> None:
+        """One control step: PD targets = next reference pose + residual actions, assist, physics."""
         w, b, d = self.world, self.bank, self.world.data
-        n = self.config.num_envs
         c, f = self.clip, np.minimum(self.frame + 1, b.frames - 1)
-        targets = b.hinges[c, f] + ACTION_SCALE * np.clip(actions, -4.0, 4.0)
-        d.ctrl[w.actuators] = targets
-        force_sum = np.zeros(n)
+        d.ctrl[w.actuators] = b.hinges[c, f] + ACTION_SCALE * np.clip(actions, -4.0, 4.0)
+        force_sum = np.zeros(w.size)
         for _ in range(SUBSTEPS):
             pos, quat, _, vel, angvel, _, _ = self._state()
             if self.assist > 0:
@@ -172,11 +155,48 @@ class TrackingEnv:
             mujoco.mj_step(w.model, d)
         self.last_assist_force = force_sum / SUBSTEPS
         self.frame = f
+
+    def off_reference(self) -> np.ndarray:
+        """(N,) pelvis further than TERMINATE_DISTANCE from the reference pelvis."""
+        pos = self._state()[0]
+        return np.linalg.norm(pos - self.bank.root_pos[self.clip, self.frame], axis=1) > TERMINATE_DISTANCE
+
+
+class TrackingEnv(Tracker):
+    """Training: random bodies, random clips; `reset()` -> obs, `step(actions)` -> (obs, reward,
+    terminated, truncated, info), with automatic resets at a random frame of a random clip of the body."""
+
+    def __init__(self, config: EnvConfig):
+        self.config = config
+        self.rng = np.random.default_rng(config.seed)
+        shapes = random_shapes(self.rng, config.num_envs)
+        bank = make_bank(shapes, config.clips_per_body, self.rng, config.clip_seconds, config.max_speed)
+        super().__init__(build_world(shapes, collide_agents=False), bank, shapes, assist=1.0)
+        self.clips_of = [np.flatnonzero(bank.owner == k) for k in range(config.num_envs)]
+        self.age = np.zeros(config.num_envs, int)
+
+    def refresh_clips(self) -> None:
+        """New random paths for the same bodies."""
+        c = self.config
+        self.bank = make_bank(self.shapes, c.clips_per_body, self.rng, c.clip_seconds, c.max_speed)
+
+    def _reset_envs(self, envs: np.ndarray) -> None:
+        clips = [self.rng.choice(self.clips_of[k]) for k in envs]
+        frames = [int(self.rng.integers(0, self.bank.frames - 30)) for _ in envs]
+        self.age[envs] = 0
+        self.place(envs, clips, frames)
+
+    def reset(self) -> np.ndarray:
+        self._reset_envs(np.arange(self.config.num_envs))
+        return self.observe()
+
+    def step(self, actions: np.ndarray):
+        self.advance(actions)
         self.age += 1
-        fell, _ = w.contacts()
+        fell = self.world.contacts().fallen
         reward, far = self._reward(fell)
         terminated = fell | far
-        truncated = ~terminated & ((self.frame >= b.frames - 1) | (self.age >= MAX_EPISODE))
+        truncated = ~terminated & ((self.frame >= self.bank.frames - 1) | (self.age >= MAX_EPISODE))
         info = {"assist_force": self.last_assist_force.copy(), "fell": fell, "far": far}
         done = terminated | truncated
         if done.any():

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..motion.body import BodyShape
 from ..motion.kinematic import animate
-from ..motion.skeleton import quat_conj, quat_mul, quat_rotate, quat_to_axis_angle
+from ..motion.skeleton import quat_conj, quat_mul, quat_to_axis_angle
 from .humanoid import CONTROL_HZ, hinge_angles, root_quaternion
 
 PLAN_DT = 0.1
@@ -110,16 +110,17 @@ def make_bank(shapes: Sequence[BodyShape], clips_per_body: int, rng: np.random.G
     paths, heads = np.concatenate(paths), np.concatenate(heads)
     motion = animate(paths, heads, PLAN_DT, [shapes[b] for b in owner], height_at=height_at, fps=CONTROL_HZ,
                      seed=int(rng.integers(1 << 31)))
+    return bank_from_motion(motion, owner, paths)
+
+
+def bank_from_motion(motion: dict, owner: np.ndarray, plan_positions: np.ndarray) -> ReferenceBank:
+    """A bank from `motion.kinematic.animate` output at the control rate (30 Hz)."""
     jq = motion["joint_quaternions"].astype(np.float64)
     dt = 1.0 / CONTROL_HZ
     root_pos = motion["root_positions"].astype(np.float64)
     root_quat = root_quaternion(jq[:, :, 0])
     hinges = np.unwrap(hinge_angles(jq), axis=1)
-    return ReferenceBank(owner=owner, root_pos=root_pos, root_quat=root_quat, hinges=hinges,
+    return ReferenceBank(owner=np.asarray(owner), root_pos=root_pos, root_quat=root_quat, hinges=hinges,
                          root_vel=_derivative(root_pos, dt), root_angvel=_angular_velocity_body(root_quat, dt),
                          hinge_vel=_derivative(hinges, dt), bodies=motion["joint_positions"].astype(np.float64),
-                         plan_positions=paths)
-
-
-def world_angular_velocity(root_quat: np.ndarray, body_angvel: np.ndarray) -> np.ndarray:
-    return quat_rotate(root_quat, body_angvel)
+                         plan_positions=np.asarray(plan_positions))

@@ -25,6 +25,7 @@ from ..terrain import Heightfield
 from .humanoid import FOOT_BODIES, NUM_HINGES, TIMESTEP, HumanoidSpec, humanoid_xml
 
 WORLD_BIT = 1
+TERRAIN, OBSTACLE = -1, -2  # geom_owner of static geoms
 _HUMANOID_BITS = 30
 _ALL_BITS = (1 << (_HUMANOID_BITS + 1)) - 1
 
@@ -47,7 +48,7 @@ class World:
     hinge_qvel: np.ndarray     # (N, 69)
     actuators: np.ndarray      # (N, 69) ctrl index of every hinge's actuator
     bodies: np.ndarray         # (N, 24) body ids in skeleton order
-    geom_owner: np.ndarray     # (ngeom,) humanoid of each geom, -1 for the static world
+    geom_owner: np.ndarray     # (ngeom,) humanoid of each geom, TERRAIN or OBSTACLE for static ones
     geom_joint: np.ndarray     # (ngeom,) skeleton joint of each humanoid geom, -1 for the world
     masses: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) kg
 
@@ -66,25 +67,38 @@ class World:
         qvel[v + 3:v + 6] = 0.0 if root_angvel is None else root_angvel
         qvel[self.hinge_qvel[k]] = 0.0 if hinge_vel is None else hinge_vel
 
-    def contacts(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per humanoid this step: (N,) a non-foot body touches the world; (N,) it touches another humanoid."""
+    def contacts(self) -> "Contacts":
+        """Who touches what this step (see `Contacts`)."""
         n = self.size
-        ground = np.zeros(n, bool)
-        other = np.zeros(n, bool)
+        result = Contacts(np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros((n, 4), bool))
         ncon = self.data.ncon
         if ncon == 0:
-            return ground, other
+            return result
         geoms = self.data.contact.geom[:ncon]
         owner = self.geom_owner[geoms]
         joint = self.geom_joint[geoms]
-        world_pair = (owner == -1).any(axis=1)
         for side in (0, 1):
             mine = owner[:, side] >= 0
-            not_foot = ~np.isin(joint[:, side], FOOT_BODIES)
-            ground[owner[mine & world_pair & not_foot, side]] = True
-        both = (owner >= 0).all(axis=1) & (owner[:, 0] != owner[:, 1])
-        other[owner[both].ravel()] = True
-        return ground, other
+            other = owner[:, 1 - side]
+            foot = np.isin(joint[:, side], FOOT_BODIES)
+            on_ground = mine & (other == TERRAIN)
+            result.fallen[owner[on_ground & ~foot, side]] = True
+            result.obstacle[owner[mine & (other == OBSTACLE), side]] = True
+            result.agent[owner[mine & (other >= 0) & (other != owner[:, side]), side]] = True
+            for i, body in enumerate(FOOT_BODIES):
+                result.feet[owner[on_ground & (joint[:, side] == body), side], i] = True
+        return result
+
+
+@dataclass
+class Contacts:
+    """Per humanoid (N,): a non-foot body touches the terrain (a fall), it touches an obstacle, it touches
+    another humanoid; feet (N, 4): left ankle, right ankle, left toe, right toe on the terrain."""
+
+    fallen: np.ndarray
+    obstacle: np.ndarray
+    agent: np.ndarray
+    feet: np.ndarray
 
 
 def _hfield_xml(hf: Heightfield) -> tuple[str, str, float]:
@@ -168,7 +182,10 @@ def _index(model: mujoco.MjModel, specs: list[HumanoidSpec], hf: Heightfield) ->
     bodies = np.array([[model.body(s.prefix + j).id for j in JOINT_NAMES] for s in specs], dtype=int)
     bodies = bodies.reshape(-1, NUM_JOINTS)
     actuators = np.array([[model.actuator(s.prefix + h).id for h in hinge_names] for s in specs], dtype=int)
-    geom_owner = np.full(model.ngeom, -1)
+    geom_owner = np.full(model.ngeom, TERRAIN)
+    for g in range(model.ngeom):
+        if model.geom(g).name.startswith("obstacle"):
+            geom_owner[g] = OBSTACLE
     geom_joint = np.full(model.ngeom, -1)
     for k in range(len(specs)):
         for j in range(NUM_JOINTS):
