@@ -8,6 +8,7 @@ import torch
 
 from trace_pace_addon import loop, maps
 from trace_pace_addon.crowd_state import CrowdState
+from trace_pace_addon.data.features import MODEL_NEIGHBOURS
 from trace_pace_addon.plan_follower import PlanFollower
 from trace_pace_addon.scene import CrowdScene
 from trace_pace_addon.trace import planner as P
@@ -103,7 +104,7 @@ def test_histories_synthesised_or_taken_from_past():
     ego_b = ctx.ego_past[1].numpy()
     assert ego_b[-1, :2] == pytest.approx([0, 0]) and ego_b[-11, 0] == pytest.approx(-1.0, abs=0.08)  # came from behind
     assert (ego_b[:20] == 0).all()
-    assert ctx.neigh_past.shape[1] == P.MAX_NEIGHBOURS and ctx.neigh_past[0, :2, -1, 7].tolist() == [1, 1]
+    assert ctx.neigh_past.shape[1] == MODEL_NEIGHBOURS and ctx.neigh_past[0, :2, -1, 7].tolist() == [1, 1]
 
 
 def test_objectives_follow_the_scene_guidance():

@@ -12,14 +12,13 @@ import numpy as np
 
 from ..progress import Progress, ensure
 from . import save_npz
+from .features import NEIGHBOUR_RADIUS, history_features, neighbour_features, to_ego
 
 HISTORY, FUTURE = 31, 52  # frames, the current one is the last history frame
-NEIGHBOR_RADIUS = 15.0
-MAX_NEIGHBORS = 20
+MAX_NEIGHBORS = 20  # the caches' neighbour axis (trimmed to what any sample uses)
 DEFAULT_STRIDE = 5  # frames between two samples of the same agent (consecutive ones are near-duplicates)
 DT = 0.1
 ORCA_EXTENT = 0.8  # radius 0.4
-FEATURES = ("x", "y", "cos_psi", "sin_psi", "speed", "length", "width", "available")
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -57,25 +56,9 @@ def _valid_starts(available: np.ndarray, stride: int) -> list[np.ndarray]:
     return out
 
 
-def _to_ego(points: np.ndarray, origin: np.ndarray, heading: float) -> np.ndarray:
-    c, s = np.cos(heading), np.sin(heading)
-    d = points - origin
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def _features(pos, head, speed, avail, extent, origin, heading) -> np.ndarray:
-    """(..., T, 8) history features in the ego frame, zeros where unavailable."""
-    xy = _to_ego(pos, origin, heading)
-    psi = head - heading
-    ext = np.broadcast_to(extent[..., None, :], xy.shape)
-    feat = np.concatenate([xy, np.cos(psi)[..., None], np.sin(psi)[..., None], speed[..., None], ext,
-                           np.ones(xy.shape[:-1] + (1,))], axis=-1)
-    return np.where(avail[..., None], feat, 0.0)
-
-
 def scene_samples(positions: np.ndarray, headings: np.ndarray, available: np.ndarray, extent: np.ndarray,
                   stride: int = DEFAULT_STRIDE, max_neighbors: int = MAX_NEIGHBORS,
-                  radius: float = NEIGHBOR_RADIUS) -> dict:
+                  radius: float = NEIGHBOUR_RADIUS) -> dict:
     """All samples of one scene timeline as a dict of arrays (neighbour axis padded to max_neighbors)."""
     available = np.asarray(available, dtype=bool)
     positions = np.where(available[..., None], positions, 0.0)
@@ -87,24 +70,20 @@ def scene_samples(positions: np.ndarray, headings: np.ndarray, available: np.nda
             hist = slice(t0 - HISTORY + 1, t0 + 1)
             fut = slice(t0 + 1, t0 + FUTURE + 1)
             origin, heading = positions[a, t0], float(headings[a, t0])
-            cols["ego_past"].append(_features(positions[a, hist], headings[a, hist], speed[a, hist],
-                                              available[a, hist], extent[a], origin, heading))
-            fxy = _to_ego(positions[a, fut], origin, heading)
+            cols["ego_past"].append(history_features(positions[a, hist], headings[a, hist], speed[a, hist],
+                                                     available[a, hist], extent[a], origin, heading))
+            fxy = to_ego(positions[a, fut], origin, heading)
             cols["future"].append(np.concatenate([fxy, _wrap(headings[a, fut] - heading)[:, None],
                                                   np.ones((FUTURE, 1))], axis=1))
-            dist = np.linalg.norm(positions[:, t0] - origin, axis=1)
-            near = np.flatnonzero(available[:, t0] & (dist <= radius) & (np.arange(len(dist)) != a))
-            near = near[np.argsort(dist[near], kind="stable")][:max_neighbors]
+            npast, near = neighbour_features(positions[:, hist], headings[:, hist], speed[:, hist], available[:, hist],
+                                             extent, a, max_neighbors, radius)
             m = len(near)
-            npast = np.zeros((max_neighbors, HISTORY, 8))
             nfut = np.zeros((max_neighbors, FUTURE, 3))
             next_ = np.zeros((max_neighbors, 2))
             if m:
-                npast[:m] = _features(positions[near][:, hist], headings[near][:, hist], speed[near][:, hist],
-                                      available[near][:, hist], extent[near], origin, heading)
                 fa = available[near][:, fut]
                 nfut[:m] = np.where(fa[..., None], np.concatenate(
-                    [_to_ego(positions[near][:, fut], origin, heading), np.ones(fa.shape + (1,))], axis=-1), 0.0)
+                    [to_ego(positions[near][:, fut], origin, heading), np.ones(fa.shape + (1,))], axis=-1), 0.0)
                 next_[:m] = extent[near]
             cols["neigh_past"].append(npast)
             cols["neigh_future"].append(nfut)

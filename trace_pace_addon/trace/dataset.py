@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from .. import maps
+from ..data.features import MODEL_NEIGHBOURS
 from ..data.stats import future_states
 
 NO_MAP_FILL = 0.5  # the value a dropped (or absent) map is filled with
@@ -78,7 +79,7 @@ class _Cache:
 class SampleSet:
     """All samples of one or more caches; `batch(idx, generator, ...)` builds a training Batch."""
 
-    def __init__(self, paths: Sequence[str | Path], max_neighbours: int = 16, map_resolution: Optional[int] = None,
+    def __init__(self, paths: Sequence[str | Path], max_neighbours: int = MODEL_NEIGHBOURS, map_resolution: Optional[int] = None,
                  crop_dir: Optional[Path] = None):
         """map_resolution None: 224x224 crops on the fly; otherwise pooled crops of that size, precomputed."""
         self.map_resolution = map_resolution

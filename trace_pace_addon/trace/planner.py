@@ -45,6 +45,7 @@ import torch
 
 from .. import maps
 from ..crowd_state import REACHED, CrowdState, Plan
+from ..data.features import MODEL_NEIGHBOURS, history_features, neighbour_features
 from ..progress import Progress
 from ..scene import CrowdScene
 from . import guidance as G
@@ -55,8 +56,6 @@ from .sampler import Context, SamplerOptions, sample
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "trace"
 DEFAULT_WEIGHTS_FILE = ASSETS / "trace.pt"
-NEIGHBOUR_RADIUS = 15.0
-MAX_NEIGHBOURS = 16
 HOLD_RADIUS = 1.0  # metres: within this of its final waypoint a plan settles onto it and stops
 PASS_RADIUS = 3.0  # metres: a plan passing its final waypoint this close and walking away stops at its closest approach
 PASS_AWAY = 0.5  # metres it must draw away after the closest approach to count as passing
@@ -94,18 +93,13 @@ def _load(path: str, mtime: float) -> tuple[TraceModel, TraceConfig]:
 # ---------------------------------------------------------------- histories -> model inputs
 
 
-def history_features(points: np.ndarray, headings: np.ndarray, available: np.ndarray, origin: np.ndarray,
-                     heading0: float, extent: np.ndarray, dt: float) -> np.ndarray:
-    """World histories (K, F, 2), (K, F), (K, F) bool -> (K, F, 8) features in the frame at origin/heading0."""
-    c, s = math.cos(heading0), math.sin(heading0)
-    d = points - origin
-    x, y = c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
-    psi = headings - heading0
+def window_speeds(points: np.ndarray, dt: float) -> np.ndarray:
+    """(K, F) speeds along histories (K, F, 2): backward differences, the window's first frame forward.
+    Training's `samples.frame_speeds` differs at a window's first frame (it looks back past the window) and
+    at the first frame of a partial `past` (here 0: the padding repeats it); kept as the bundled weights
+    have always been planned with it."""
     step = np.linalg.norm(np.diff(points, axis=1), axis=-1) / dt
-    speed = np.concatenate([step[:, :1], step], 1)  # backward difference; the first frame forward
-    ext = np.broadcast_to(extent[:, None], points.shape)
-    f = np.stack([x, y, np.cos(psi), np.sin(psi), speed, ext[..., 0], ext[..., 1], available.astype(float)], -1)
-    return (f * available[..., None]).astype(np.float32)
+    return np.concatenate([step[:, :1], step], 1)
 
 
 @dataclass
@@ -156,17 +150,13 @@ def _headings_along(points: np.ndarray, current: float) -> np.ndarray:
 
 def build_context(tracks: Tracks, extent: np.ndarray, raster: maps.WorldRaster, history: int, dt: float) -> Context:
     pts, hd, av = tracks.points[:, -history:], tracks.headings[:, -history:], tracks.available[:, -history:]
-    n = len(pts)
     pos, heading = pts[:, -1], hd[:, -1]
-    ego = np.stack([history_features(pts[i:i + 1], hd[i:i + 1], av[i:i + 1], pos[i], heading[i], extent[i:i + 1], dt)[0]
-                    for i in range(n)])
-    neigh = np.zeros((n, MAX_NEIGHBOURS, history, 8), dtype=np.float32)
-    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-    for i in range(n):
-        others = [j for j in np.argsort(dist[i]) if j != i and dist[i, j] <= NEIGHBOUR_RADIUS][:MAX_NEIGHBOURS]
-        if others:
-            neigh[i, :len(others)] = history_features(pts[others], hd[others], av[others], pos[i], heading[i],
-                                                      extent[others], dt)
+    speeds = window_speeds(pts, dt)
+    agents = range(len(pts))
+    ego = np.stack([history_features(pts[i], hd[i], speeds[i], av[i], extent[i], pos[i], float(heading[i]))
+                    for i in agents]).astype(np.float32)
+    neigh = np.stack([neighbour_features(pts, hd, speeds, av, extent, i, MODEL_NEIGHBOURS)[0]
+                      for i in agents]).astype(np.float32)
     crops = raster.crops(pos, heading)
     return Context(ego_past=torch.from_numpy(ego), neigh_past=torch.from_numpy(neigh),
                    raster=torch.from_numpy(crops), speed0=torch.tensor(tracks.speed, dtype=torch.float32),
