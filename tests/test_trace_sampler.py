@@ -6,8 +6,8 @@ import torch
 
 from trace_pace_addon.progress import Cancelled, Progress
 from trace_pace_addon.trace import guidance as G
-from trace_pace_addon.trace.config import ModelConfig
-from trace_pace_addon.trace.diffusion import Normaliser, Schedule
+from trace_pace_addon.trace.config import DiffusionConfig, ModelConfig
+from trace_pace_addon.trace.diffusion import Normaliser, Schedule, cosine_alphas_cumprod
 from trace_pace_addon.trace.model import TraceModel
 from trace_pace_addon.trace.sampler import Context, SamplerOptions, sample
 
@@ -100,6 +100,13 @@ def test_schedule_strides_and_posterior_end():
     assert float(std) == 0
     ac = full.full_alphas_cumprod
     assert (ac[1:] < ac[:-1]).all() and 0 < float(ac[-1]) < 1e-3 < float(ac[0]) < 1
+
+
+def test_schedule_from_a_config_uses_its_numbers():
+    sch = Schedule.from_config(DiffusionConfig(steps=40, cosine_s=0.02, max_beta=0.5), sample_steps=8)
+    assert sch.train_steps == 40 and len(sch.timesteps) == 8 and sch.timesteps[-1] == 39
+    np.testing.assert_allclose(sch.full_alphas_cumprod.numpy(), cosine_alphas_cumprod(40, 0.02, 0.5), rtol=1e-6)
+    assert not np.allclose(cosine_alphas_cumprod(40, 0.02, 0.5), cosine_alphas_cumprod(40))  # the config matters
 
 
 def test_finalise_edits_plans_before_the_choice_and_guidance_only_losses_are_not_scored():

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .config import DiffusionConfig
+
 ACCEL_RANGE = (-10.0, 8.0)  # m/s^2
 SPEED_RANGE = (-10.0, 30.0)  # m/s
 
@@ -79,6 +81,11 @@ class Schedule:
     With `sample_steps < K` the chain is respaced: the kept steps' cumulative alphas stay the same and the
     per-step betas are recomputed from them, so ancestral sampling stays an exact DDPM on fewer steps.
     """
+
+    @classmethod
+    def from_config(cls, cfg: DiffusionConfig, sample_steps: int | None = None) -> "Schedule":
+        """The schedule a model was trained with (its config's diffusion section), sampled in `sample_steps`."""
+        return cls(cfg.steps, cfg.cosine_s, cfg.max_beta, sample_steps)
 
     def __init__(self, steps: int = 100, s: float = 0.008, max_beta: float = 0.999, sample_steps: int | None = None):
         self.train_steps = steps

@@ -234,7 +234,7 @@ def guided_options(args, w: float) -> SamplerOptions:
 
 def table_orca(args, progress: Progress) -> str:
     model, cfg = load_model(args.weights)
-    schedule = Schedule(cfg.diffusion.steps, cfg.diffusion.cosine_s, cfg.diffusion.max_beta, args.steps)
+    schedule = Schedule.from_config(cfg.diffusion, args.steps)
     scenes = load_eval_scenes(Path(args.cache), args.scenes)
     weights = guidance_weights(args.guidance_weights, args.steps)
     opts = guided_options(args, args.w)
@@ -371,7 +371,7 @@ def table_forecast(args, splits: list[str], progress: Progress) -> tuple[list[st
         add(f"CV-{args.samples}", split, "-", n, constant_velocity(scenes, args.samples, args.seed), scenes)
         for _, name, wpath, w in [j for j in jobs if j[0] == split]:
             model, cfg = load_model(wpath)
-            schedule = Schedule(cfg.diffusion.steps, cfg.diffusion.cosine_s, cfg.diffusion.max_beta, args.steps)
+            schedule = Schedule.from_config(cfg.diffusion, args.steps)
             samples = _free_samples(model, schedule, scenes, args, w, args.seed, progress.sub(done / len(jobs), (done + 1) / len(jobs)))
             add(name, split, w, n, samples, scenes)
             done += 1
@@ -396,7 +396,7 @@ def table_guidance(args, splits: list[str], progress: Progress) -> list[str]:
     jobs = [(split, name, wpath, w) for split in splits for name, wpath in real_models(args, split) for w in args.cfg_weights]
     for j, (split, name, wpath, w) in enumerate(jobs):
         model, cfg = load_model(wpath)
-        schedule = Schedule(cfg.diffusion.steps, cfg.diffusion.cosine_s, cfg.diffusion.max_beta, args.steps)
+        schedule = Schedule.from_config(cfg.diffusion, args.steps)
         scenes = load_eval_scenes(REPO / "cache" / f"samples_eth_ucy_{split}_test.npz", args.scenes, args.max_agents,
                                   frame_stride=REAL_FRAME_STRIDE)
         sub = progress.sub(j / len(jobs), (j + 1) / len(jobs))

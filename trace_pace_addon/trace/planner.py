@@ -295,8 +295,7 @@ class TracePlanner:
         self.value_fn = options.pop("value_fn", None)
         self.options = sampler_options(options)
         self.model, self.cfg = load_model(weights)
-        d = self.cfg.diffusion
-        self.schedule = Schedule(d.steps, d.cosine_s, d.max_beta, min(self.options.steps, d.steps))
+        self.schedule = Schedule.from_config(self.cfg.diffusion, min(self.options.steps, self.cfg.diffusion.steps))
 
     def plan(self, state: CrowdState, progress: Optional[Progress] = None) -> Plan:
         scene, model_cfg = state.scene, self.cfg.model

@@ -69,7 +69,7 @@ class Trainer:
         if cfg.norm_add is None:
             add, div = compute_stats(self.data.targets().numpy())
             cfg.norm_add, cfg.norm_div = add.tolist(), div.tolist()
-        self.schedule = Schedule(cfg.diffusion.steps, cfg.diffusion.cosine_s, cfg.diffusion.max_beta)
+        self.schedule = Schedule.from_config(cfg.diffusion)
         torch.manual_seed(tc.seed)
         self.model = build_model(cfg)
         if init is not None:
