@@ -44,7 +44,7 @@ class Plan:
 
 @dataclass
 class Segment:
-    """What a follower executed: `steps` frames at the plan rate after the state's time (t + dt ... t + seconds)."""
+    """What a follower executed: K frames at the plan rate after the state's time (t + dt ... t + seconds)."""
     positions: np.ndarray  # (N, K, 2) world metres
     headings: np.ndarray  # (N, K) radians
     speeds: np.ndarray  # (N, K) m/s along the path at each frame
