@@ -88,7 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("animate", help="plan, then generate full-body motion (optionally write USD)")
     _add_planning_args(p)
-    p.add_argument("--motion", choices=("kinematic",), default="kinematic")
+    p.add_argument("--motion", choices=("kinematic", "physics"), default="kinematic",
+                   help="kinematic: motion matching; physics: simulated humanoids in MuJoCo (PACER)")
+    p.add_argument("--policy", default=None, help="physics tracker weights (default assets/pace/tracker.pt)")
     p.add_argument("--usd", help="also write the crowd as UsdSkel (.usd, .usda or .usdc)")
     p.add_argument("--instanced", action="store_true", help="USD: one prototype per body shape, instanced agents")
 
@@ -124,10 +126,14 @@ def _load_scene(path: str, seed: Optional[int]):
 def _cmd_plan(args, motion: Optional[str]) -> int:
     from .pipeline import run_pipeline, write_usd
     scene = _load_scene(args.scene, args.seed)
-    result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args))
+    result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args),
+                          policy=getattr(args, "policy", None))
     out = result.save(args.out)
     print(f"wrote {out} ({result.num_agents} agents, {result.plan_positions.shape[1]} plan steps"
           + (f", {result.motion['root_positions'].shape[1]} motion frames" if result.has_motion else "") + ")")
+    if motion == "physics":
+        from .pace.follow import physics_summary
+        print("\n".join(physics_summary(result.extras, result.agent_ids)))
     if getattr(args, "usd", None):
         print(f"wrote {write_usd(result, args.usd, instanced=args.instanced)}")
     if args.plot:
@@ -187,6 +193,9 @@ def _delegate(command: str, rest: list[str]) -> int:
     if command == "train" and target == "trace":
         from .trace.train import main
         return main(rest) or 0
+    if command == "train" and target == "pace":
+        from .pace.train import main
+        return main(rest) or 0
     if command == "eval" and target == "trace":
         from .trace.evaluate import main
         return main(rest) or 0
@@ -194,7 +203,7 @@ def _delegate(command: str, rest: list[str]) -> int:
         from .eval_orca import main
         return main(rest) or 0
     print(f"usage: python -m trace_pace_addon {command} "
-          + ("trace --config FILE" if command == "train" else "trace --table orca|real | orca"), file=sys.stderr)
+          + ("trace|pace --config FILE" if command == "train" else "trace --table orca|real | orca"), file=sys.stderr)
     return 2
 
 

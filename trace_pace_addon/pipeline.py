@@ -11,11 +11,11 @@ from typing import Optional
 import numpy as np
 
 from .progress import Progress, ensure
-from .result import CrowdResult
+from .result import MOTION_KEYS, OPTIONAL_MOTION_KEYS, CrowdResult
 from .scene import CrowdScene
 
 PLANNERS = ("orca", "trace")
-MOTIONS = ("none", "kinematic")
+MOTIONS = ("none", "kinematic", "physics")
 
 
 class PipelineError(RuntimeError):
@@ -50,27 +50,37 @@ def plan(scene: CrowdScene, planner: str = "orca", progress: Optional[Progress] 
 
 
 def animate(scene: CrowdScene, result: CrowdResult, motion: str = "kinematic",
-            progress: Optional[Progress] = None) -> CrowdResult:
+            progress: Optional[Progress] = None, policy: Optional[str] = None) -> CrowdResult:
+    """Full-body motion for every plan: kinematic (motion matching) or physics (PACER-style humanoids in
+    MuJoCo, `policy` = tracker weights, default assets/pace/tracker.pt)."""
     if motion == "none":
         return result
-    if motion != "kinematic":
+    if motion not in MOTIONS:
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
     from .motion.body import BodyShape
-    from .motion.kinematic import animate as animate_kinematic
     from .terrain import Heightfield
 
-    height_at = None
-    if scene.terrain is not None:
-        height_at = Heightfield.from_terrain(scene.terrain).height_at
+    heightfield = Heightfield.from_terrain(scene.terrain) if scene.terrain is not None else None
     shapes = [BodyShape.from_height_gender(a.body.height, a.body.gender) for a in scene.agents]
-    result.motion = animate_kinematic(result.plan_positions, result.plan_headings, result.plan_dt, shapes,
-                                      height_at=height_at, fps=scene.fps, seed=scene.seed, progress=progress)
+    if motion == "kinematic":
+        from .motion.kinematic import animate as animate_kinematic
+        result.motion = animate_kinematic(result.plan_positions, result.plan_headings, result.plan_dt, shapes,
+                                          height_at=heightfield.height_at if heightfield else None, fps=scene.fps,
+                                          seed=scene.seed, progress=progress)
+    else:
+        from .pace.follow import follow_plans, obstacles_from_scene, physics_extras
+        out = follow_plans(result.plan_positions, result.plan_headings, result.plan_dt, shapes, heightfield,
+                           obstacles_from_scene(scene), fps=scene.fps, seed=scene.seed, policy_path=policy,
+                           progress=progress)
+        result.extras.update(physics_extras(out))
+        result.motion = {k: out[k] for k in MOTION_KEYS + OPTIONAL_MOTION_KEYS}
     result.validate()
     return result
 
 
 def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str] = None,
-                 progress: Optional[Progress] = None, planner_options: Optional[dict] = None) -> CrowdResult:
+                 progress: Optional[Progress] = None, planner_options: Optional[dict] = None,
+                 policy: Optional[str] = None) -> CrowdResult:
     """Plan every agent of `scene`, then (optionally) give each plan full-body motion."""
     progress = ensure(progress)
     motion = motion or "none"
@@ -78,7 +88,7 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
     plan_share = 0.6 if motion != "none" else 1.0
     result = plan(scene, planner, progress.sub(0.0, plan_share), planner_options)
-    result = animate(scene, result, motion, progress.sub(plan_share, 1.0))
+    result = animate(scene, result, motion, progress.sub(plan_share, 1.0), policy=policy)
     progress.report(1.0, "done")
     return result
 

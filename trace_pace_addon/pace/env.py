@@ -22,6 +22,7 @@ from ..motion.body import BodyShape
 from ..motion.skeleton import JOINT_NAMES, quat_conj, quat_mul, quat_rotate, quat_to_axis_angle, quat_to_matrix
 from .humanoid import NUM_HINGES, SUBSTEPS
 from .reference import ReferenceBank, make_bank, random_shapes
+from .terrains import TILE, training_terrain
 from .world import World, build_world
 
 ACTION_SCALE = 0.3
@@ -62,6 +63,7 @@ class EnvConfig:
     clips_per_body: int = 8
     clip_seconds: float = 10.0
     max_speed: float = 2.0
+    terrain_tiles: int = 0  # 0: flat ground; else a terrains.training_terrain of this many tiles a side
     seed: int = 0
 
 
@@ -170,15 +172,27 @@ class TrackingEnv(Tracker):
         self.config = config
         self.rng = np.random.default_rng(config.seed)
         shapes = random_shapes(self.rng, config.num_envs)
-        bank = make_bank(shapes, config.clips_per_body, self.rng, config.clip_seconds, config.max_speed)
-        super().__init__(build_world(shapes, collide_agents=False), bank, shapes, assist=1.0)
-        self.clips_of = [np.flatnonzero(bank.owner == k) for k in range(config.num_envs)]
+        terrain = training_terrain(self.rng, config.terrain_tiles) if config.terrain_tiles else None
+        self.shapes = shapes
+        world = build_world(shapes, heightfield=terrain, collide_agents=False)
+        self.world = world
+        super().__init__(world, self._make_bank(), shapes, assist=1.0)
+        self.clips_of = [np.flatnonzero(self.bank.owner == k) for k in range(config.num_envs)]
         self.age = np.zeros(config.num_envs, int)
+
+    def _make_bank(self) -> ReferenceBank:
+        c = self.config
+        hf = self.world.heightfield
+        starts = None
+        if c.terrain_tiles:  # anywhere but the outer tiles, so that paths rarely leave the terrain
+            half = c.terrain_tiles * TILE / 2 - TILE
+            starts = self.rng.uniform(-half, half, (len(self.shapes), 2))
+        return make_bank(self.shapes, c.clips_per_body, self.rng, c.clip_seconds, c.max_speed,
+                         height_at=hf.height_at if c.terrain_tiles else None, starts=starts)
 
     def refresh_clips(self) -> None:
         """New random paths for the same bodies."""
-        c = self.config
-        self.bank = make_bank(self.shapes, c.clips_per_body, self.rng, c.clip_seconds, c.max_speed)
+        self.bank = self._make_bank()
 
     def _reset_envs(self, envs: np.ndarray) -> None:
         clips = [self.rng.choice(self.clips_of[k]) for k in envs]

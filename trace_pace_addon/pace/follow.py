@@ -6,13 +6,15 @@ contacts with the terrain, the obstacles and the other humanoids. The root assis
 level the policy was trained down to (`assist` in the policy file) and reported in newtons; the goal
 of training is zero.
 
-Nothing is hidden: a humanoid that falls (a non-foot body on the ground, or its pelvis more than 0.5 m
-off its reference) gets a `fell` event with time and place and is simulated on as it lies; contacts with
-obstacles and other humanoids are events too. Output has the kinematic stage's motion keys, so bake and
+Nothing is hidden: a humanoid that falls (a non-foot body on the ground) gets a `fell` event with time
+and place and is simulated on as it lies; one whose pelvis is more than 0.5 m off its reference (blocked,
+pushed, stumbling) gets a `lost` event (PACER counts both as failures); contacts with obstacles and other
+humanoids are events too. Output has the kinematic stage's motion keys, so bake and
 USD work unchanged.
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -52,8 +54,10 @@ def follow_plans(plan_positions: np.ndarray, plan_headings: np.ndarray, plan_dt:
                  seed: int = 0, policy_path=None, progress: Optional[Progress] = None) -> dict:
     """Simulate every agent following its plan. Returns the motion dict of `motion.kinematic.animate`
     (at `fps`) plus `events` (list of dicts), `assist_force_mean` and `assist_force_max` (N,) newtons,
-    `fell` (N,) bool and `reference_error` (N,) mean pelvis distance from the kinematic reference."""
+    `fell` and `lost` (N,) bool (ever fell / ever drifted 0.5 m off the reference), `reference_error` (N,) mean pelvis distance from the kinematic reference, and
+    `timings` (seconds spent on the kinematic reference, building the world, simulating)."""
     progress = ensure(progress)
+    clock = [time.perf_counter()]
     policy, meta = load_tracker(policy_path)
     heightfield = heightfield or Heightfield.flat()
     n = len(shapes)
@@ -61,10 +65,12 @@ def follow_plans(plan_positions: np.ndarray, plan_headings: np.ndarray, plan_dt:
     motion = animate(plan_positions, plan_headings, plan_dt, list(shapes), height_at=heightfield.height_at,
                      fps=CONTROL_HZ, seed=seed, progress=progress.sub(0.0, 0.15))
     bank = bank_from_motion(motion, np.arange(n), plan_positions)
+    clock.append(time.perf_counter())
     progress.report(0.15, "building the physics world")
     world = build_world(shapes, heightfield=heightfield, obstacles=obstacles, collide_agents=True)
     tracker = Tracker(world, bank, shapes, assist=float(meta.get("assist", 0.0)))
     tracker.place(np.arange(n), np.arange(n), np.zeros(n, int))
+    clock.append(time.perf_counter())
 
     frames = bank.frames
     root = np.zeros((n, frames, 3))
@@ -73,6 +79,7 @@ def follow_plans(plan_positions: np.ndarray, plan_headings: np.ndarray, plan_dt:
     force_sum, force_max = np.zeros(n), np.zeros(n)
     events: list[dict] = []
     fallen = np.zeros(n, bool)
+    lost = np.zeros(n, bool)
     touching_obstacle = np.zeros(n, bool)
     touching_agent = np.zeros(n, bool)
     error_sum = np.zeros(n)
@@ -95,15 +102,18 @@ def follow_plans(plan_positions: np.ndarray, plan_headings: np.ndarray, plan_dt:
         contacts = world.contacts()
         feet[:, f] = contacts.feet
         t = f / CONTROL_HZ
-        down = contacts.fallen | tracker.off_reference()
-        _events_from(down, fallen, "fell", t, root[:, f], events)
+        off = tracker.off_reference()
+        _events_from(contacts.fallen, fallen, "fell", t, root[:, f], events)
+        _events_from(off, lost, "lost", t, root[:, f], events)
         _events_from(contacts.obstacle, touching_obstacle, "hit_obstacle", t, root[:, f], events)
         _events_from(contacts.agent, touching_agent, "hit_agent", t, root[:, f], events)
-        fallen |= down
+        fallen |= contacts.fallen
+        lost |= off
         touching_obstacle, touching_agent = contacts.obstacle, contacts.agent
         if f % 15 == 0:
             progress.report(0.15 + 0.8 * f / frames, f"physics {t:.1f}/{(frames - 1) / CONTROL_HZ:.1f} s")
 
+    clock.append(time.perf_counter())
     if fps != CONTROL_HZ:
         root, quats, picked = resample_motion(root, quats, CONTROL_HZ, fps)
         feet = feet[:, picked]
@@ -119,12 +129,51 @@ def follow_plans(plan_positions: np.ndarray, plan_headings: np.ndarray, plan_dt:
         "foot_contacts": feet,
         "events": events,
         "fell": fallen,
+        "lost": lost,
         "assist_force_mean": force_sum / max(frames - 1, 1),
         "assist_force_max": force_max,
         "reference_error": error_sum / frames,
+        "timings": dict(zip(("reference", "build", "physics"), np.diff(clock))),
     }
 
 
 def obstacles_from_scene(scene) -> list[Obstacle3D]:
     return [Obstacle3D(polygon=o.polygon, height=o.height) for o in scene.obstacles]
 
+
+
+EVENT_KINDS = ("fell", "lost", "hit_obstacle", "hit_agent")
+
+
+def physics_extras(out: dict) -> dict:
+    """The rollout's events and assist as plain arrays for the CrowdResult's extras (no pickled dicts)."""
+    events = out["events"]
+    return {
+        "physics_fell": np.asarray(out["fell"], bool),
+        "physics_lost": np.asarray(out["lost"], bool),
+        "physics_assist_force_mean": np.asarray(out["assist_force_mean"], np.float32),
+        "physics_assist_force_max": np.asarray(out["assist_force_max"], np.float32),
+        "physics_reference_error": np.asarray(out["reference_error"], np.float32),
+        "physics_event_agent": np.array([e["agent"] for e in events], np.int32),
+        "physics_event_kind": np.array([EVENT_KINDS.index(e["kind"]) for e in events], np.int8),
+        "physics_event_time": np.array([e["time"] for e in events], np.float32),
+        "physics_event_position": np.array([e["position"] for e in events], np.float32).reshape(-1, 3),
+    }
+
+
+def physics_summary(extras: dict, agent_ids) -> list[str]:
+    """Lines for the CLI: falls with time and place, contact counts, the assist used."""
+    lines = []
+    kinds = extras["physics_event_kind"]
+    for a, k, t, p in zip(extras["physics_event_agent"], kinds, extras["physics_event_time"],
+                          extras["physics_event_position"]):
+        if EVENT_KINDS[k] in ("fell", "lost"):
+            what = "fell" if EVENT_KINDS[k] == "fell" else "lost its path (0.5 m off)"
+            lines.append(f"  {agent_ids[a]} {what} at {t:.2f} s near ({p[0]:.1f}, {p[1]:.1f})")
+    count = {kind: int(np.sum(kinds == i)) for i, kind in enumerate(EVENT_KINDS)}
+    lines.insert(0, f"physics: {int(np.sum(extras['physics_fell']))} of {len(agent_ids)} fell, "
+                    f"{int(np.sum(extras['physics_lost']))} lost their path; {count['hit_obstacle']} obstacle and "
+                    f"{count['hit_agent']} agent contacts; root assist mean "
+                    f"{float(np.mean(extras['physics_assist_force_mean'])):.0f} N, max "
+                    f"{float(np.max(extras['physics_assist_force_max'], initial=0.0)):.0f} N")
+    return lines

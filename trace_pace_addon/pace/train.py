@@ -36,6 +36,7 @@ class TrainConfig:
     envs_per_worker: int = 32
     clips_per_body: int = 8
     max_speed: float = 2.0
+    terrain_tiles: int = 0  # 0: flat; else tiles a side of procedural terrain (pace/terrains.py)
     refresh_clips_every: int = 100  # epochs: new random paths so the tracker does not learn a fixed set
     steps_per_epoch: int = 32
     update_epochs: int = 5
@@ -100,7 +101,8 @@ class WorkerPool:
         for w in range(config.workers):
             parent, child = ctx.Pipe()
             env_config = EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
-                                   max_speed=config.max_speed, seed=seed * 1000 + w)
+                                   max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
+                                   seed=seed * 1000 + w)
             proc = ctx.Process(target=_worker, args=(child, env_config), daemon=True)
             proc.start()
             self.conns.append(parent)
@@ -317,12 +319,38 @@ def _save(policy, optimizer, state, config, run_dir: Path) -> None:
         "hours": round(state["seconds"] / 3600, 3), "train_config": json.dumps(asdict(config))})
 
 
+def bundle(run_dir: Path, assets: Path) -> dict:
+    """Copy the run's exported policy into `assets` with its config, its log up to that policy, and a summary."""
+    data = torch.load(run_dir / "policy.pt", map_location="cpu", weights_only=True)
+    assets.mkdir(parents=True, exist_ok=True)
+    with (run_dir / "progress.csv").open() as f:
+        rows = list(csv.reader(f))
+    kept = [rows[0]] + [r for r in rows[1:] if int(r[1]) <= data["samples"]]
+    with (assets / "train_log.csv").open("w", newline="") as f:
+        csv.writer(f).writerows(kept)
+    last = dict(zip(rows[0], kept[-1]))
+    summary = {"samples": data["samples"], "hours": data["hours"], "assist": round(data["assist"], 3),
+               "epochs": int(last["epoch"]), "assist_force_mean_newtons": float(last["assist_force_mean"]),
+               "falls_per_10s_last_epoch": float(last["falls_per_10s"])}
+    (assets / "config.json").write_text(json.dumps(json.loads(data["train_config"]), indent=2) + "\n")
+    (assets / "bundled.json").write_text(json.dumps(summary, indent=2) + "\n")
+    export_policy(*load_policy(run_dir / "policy.pt")[:1], assets / "tracker.pt",
+                  {k: v for k, v in data.items() if k not in ("model", "policy")})
+    return summary
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m trace_pace_addon train pace", description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", required=True, help="JSON training config (configs/pace_tracker.json)")
+    p.add_argument("--config", help="JSON training config (configs/pace_tracker.json)")
     p.add_argument("--run", required=True, help="run folder: checkpoint, progress.csv, policy.pt (resumed)")
     p.add_argument("--hours", type=float, default=None, help="stop after this many hours of wall time")
+    p.add_argument("--bundle", metavar="ASSETS", help="instead of training, copy the run's policy to ASSETS")
     args = p.parse_args(argv)
+    if args.bundle:
+        print(json.dumps(bundle(Path(args.run), Path(args.bundle))))
+        return 0
+    if not args.config:
+        p.error("--config is required for training")
     train(TrainConfig.load(args.config), Path(args.run), args.hours)
     return 0
 
