@@ -4,7 +4,7 @@
     python examples/batch.py -- --out crowd.usd [--blend scene.blend]      # bpy as a Python module
 
 A scene without agents gets a demo crowd (two streams crossing between two boxes). Options:
---planner orca|trace, --motion kinematic, --seed N, --duration S, --agents N (demo size),
+--planner orca|trace, --motion kinematic|physics, --seed N, --duration S, --agents N (demo size),
 --writer engine|blender (USD writer), --save OUT.blend (keep the baked scene),
 --engine-python PATH (the Python that runs the engine; Blender's own normally lacks torch).
 Exits non-zero with the add-on's message when something is wrong.
@@ -26,7 +26,7 @@ def parse_args():
     p.add_argument("--out", required=True, help="USD file to write (.usd, .usdc or .usda)")
     p.add_argument("--blend", help="open this .blend first (bpy-module runs; Blender opens its own argument)")
     p.add_argument("--planner", choices=("orca", "trace"))
-    p.add_argument("--motion", choices=("kinematic",))
+    p.add_argument("--motion", choices=("kinematic", "physics"))
     p.add_argument("--seed", type=int)
     p.add_argument("--duration", type=float)
     p.add_argument("--agents", type=int, default=8, help="size of the demo crowd for a scene without agents")
@@ -107,6 +107,8 @@ def main() -> int:
         bpy.ops.wm.save_as_mainfile(filepath=str(Path(args.save).resolve()))
     baked = sum(ob.type == 'ARMATURE' and ob.trace_pace.role == 'BAKED' for ob in scene.objects)
     print(f"batch.py: {baked} agents baked, frames {scene.frame_start}-{scene.frame_end}, wrote {args.out}")
+    if settings.physics_status:
+        print(f"batch.py: {settings.physics_status}")
     return 0
 
 

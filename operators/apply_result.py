@@ -3,7 +3,7 @@ import bpy
 import numpy as np
 
 from ..trace_pace_addon.result import CrowdResult
-from . import bake, crowd_objects
+from . import bake, crowd_objects, physics_outcome
 
 
 def _ground_heights(terrain, xy: np.ndarray, depsgraph) -> np.ndarray:
@@ -65,5 +65,6 @@ def apply_result(context, path: str) -> CrowdResult:
     draw_plans(context, result)
     if result.has_motion:
         bake.bake_crowd(context, bake_arrays(result))
+    physics_outcome.apply(context.scene, result)  # or forgets an earlier one
     context.scene.trace_pace.result_path = str(path)
     return result

@@ -18,6 +18,8 @@ from .worker_client import ADDON_DIR, WorkerError
 
 MOTION_DATABASE = ADDON_DIR / "assets" / "motion" / "motion_db.npz"  # the engine's defaults, checked early
 BUNDLED_WEIGHTS = ADDON_DIR / "assets" / "trace" / "trace.pt"
+BUNDLED_POLICY = ADDON_DIR / "assets" / "pace" / "tracker.pt"  # the engine's default physics policy
+TRAIN_POLICY = "python -m trace_pace_addon train pace --config configs/pace_tracker.json"
 
 
 def trace_weights(context) -> Path:
@@ -32,6 +34,21 @@ def trace_weights(context) -> Path:
         raise WorkerError(f"TRACE weights file missing: {BUNDLED_WEIGHTS} "
                           "(set one in the add-on preferences, or plan with ORCA)")
     return BUNDLED_WEIGHTS
+
+
+def physics_policy(context) -> Path:
+    """The physics tracker policy file (add-on preference, else the bundled one); a clear error if missing."""
+    prefs = preferences.get(context)
+    custom = prefs.pace_policy if prefs is not None else ""
+    if custom:
+        path = Path(worker_client.bpy_abspath(custom))
+        if not path.is_file():
+            raise WorkerError(f"Physics policy file '{custom}' (add-on preference) does not exist")
+        return path
+    if not BUNDLED_POLICY.is_file():
+        raise WorkerError(f"Physics policy file missing: {BUNDLED_POLICY} (set Physics Policy in the add-on "
+                          f"preferences, train one with `{TRAIN_POLICY}`, or choose Kinematic motion)")
+    return BUNDLED_POLICY
 
 
 def engine_python(context) -> str:
@@ -60,8 +77,10 @@ class _EngineJob:
                          "--steps", settings.steps, "--cfg-weight", settings.cfg_weight,
                          "--guidance-mode", settings.guidance_mode, "--selection", settings.selection]
             if with_motion:
-                if settings.motion == 'kinematic' and not MOTION_DATABASE.is_file():
-                    raise WorkerError(f"Motion database missing: {MOTION_DATABASE} (needed by kinematic motion)")
+                if not MOTION_DATABASE.is_file():  # physics follows a kinematic reference too
+                    raise WorkerError(f"Motion database missing: {MOTION_DATABASE} (needed by {settings.motion} motion)")
+                if settings.motion == 'physics':
+                    args += ["--policy", physics_policy(context)]
                 args += ["--motion", settings.motion, "--bodies"]
             python = engine_python(context)
             (self.folder / "scene.json").write_text(json.dumps(data))
@@ -117,7 +136,8 @@ class _EngineOperator:
             except (ValueError, OSError) as e:
                 self.report({'ERROR'}, f"Could not apply the result: {e}")
                 return {'CANCELLED'}
-            self.report({'INFO'}, f"{self.VERB}: {result.num_agents} agents")
+            status = context.scene.trace_pace.physics_status
+            self.report({'INFO'}, f"{self.VERB}: {result.num_agents} agents" + (f"; {status}" if status else ""))
             return {'FINISHED'}
         finally:
             job.discard()

@@ -1,11 +1,13 @@
 """Saved settings (Scene), per-object crowd roles (Object) and transient job state (WindowManager)."""
 import bpy
-from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
-                       StringProperty)
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
+                       PointerProperty, StringProperty)
 
 PLANNERS = (("orca", "ORCA", "Rule-based collision avoidance (RVO2); fast, no weights needed"),
             ("trace", "TRACE", "Learned guided trajectory diffusion (needs the bundled weights)"))
-MOTIONS = (("kinematic", "Kinematic", "Mocap-driven full-body locomotion following each plan"),)
+MOTIONS = (("kinematic", "Kinematic", "Mocap-driven full-body locomotion following each plan"),
+           ("physics", "Physics", "Simulated humanoids (MuJoCo, PACER) follow each plan: they can stumble, fall "
+                                  "and touch obstacles and each other; needs the tracker policy"))
 GENDERS = (("neutral", "Neutral", ""), ("female", "Female", ""), ("male", "Male", ""))
 ROLES = (("NONE", "None", ""), ("AGENT", "Agent", "A pedestrian's start (position and heading)"),
          ("WAYPOINT", "Waypoint", "A goal of one agent, in order"),
@@ -30,6 +32,23 @@ def _selects(role: str, index_prop: str):
     return update
 
 
+class CROWD_PG_physics(bpy.types.PropertyGroup):
+    """One agent's outcome of the last physics Animate (copied from the result's extras; shown, never edited)."""
+    valid: BoolProperty(name="Has Physics", description="The last Animate simulated this agent")
+    fell: BoolProperty(name="Fell")
+    fell_time: FloatProperty(name="Fell At", unit='TIME')
+    fell_position: FloatVectorProperty(name="Fell Near", size=3, unit='LENGTH')
+    lost: BoolProperty(name="Lost Its Path", description="Got more than 0.5 m off its reference motion")
+    lost_time: FloatProperty(name="Lost At", unit='TIME')
+    obstacle_contacts: IntProperty(name="Obstacle Contacts")
+    agent_contacts: IntProperty(name="Agent Contacts")
+    first_contact_time: FloatProperty(name="First Contact", unit='TIME', default=-1.0)
+    assist_mean: FloatProperty(name="Mean Assist", description="Mean root assist force, newtons")
+    assist_max: FloatProperty(name="Max Assist", description="Largest root assist force, newtons")
+    reference_error: FloatProperty(name="Off Reference", unit='LENGTH',
+                                   description="Mean pelvis distance from the kinematic reference")
+
+
 class CROWD_PG_object(bpy.types.PropertyGroup):
     role: EnumProperty(name="Role", items=ROLES, default='NONE')
     # Agent
@@ -48,6 +67,8 @@ class CROWD_PG_object(bpy.types.PropertyGroup):
     time: FloatProperty(name="Arrival", description="Seconds from the start", default=5.0, min=0.0, unit='TIME')
     # Baked / plan objects remember which agent they show
     source: StringProperty(name="Source agent")
+    # Agent and baked objects: the last physics Animate's outcome
+    physics: PointerProperty(type=CROWD_PG_physics)
 
 
 class CROWD_PG_settings(bpy.types.PropertyGroup):
@@ -93,6 +114,8 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
     waypoint_index: IntProperty(name="Active Waypoint", update=_selects('WAYPOINT', "waypoint_index"))
     result_path: StringProperty(name="Last Result", subtype='FILE_PATH',
                                 description="The CrowdResult baked into this scene")
+    physics_status: StringProperty(name="Physics Outcome",
+                                   description="The last physics Animate's summary (empty for other results)")
 
 
 class CROWD_PG_job(bpy.types.PropertyGroup):
@@ -101,7 +124,7 @@ class CROWD_PG_job(bpy.types.PropertyGroup):
     message: StringProperty()
 
 
-CLASSES = (CROWD_PG_object, CROWD_PG_settings, CROWD_PG_job)
+CLASSES = (CROWD_PG_physics, CROWD_PG_object, CROWD_PG_settings, CROWD_PG_job)
 
 
 def register():

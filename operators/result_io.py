@@ -7,7 +7,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..trace_pace_addon.result import CrowdResult, ResultError
-from . import apply_result, crowd_objects, worker_client
+from . import apply_result, crowd_objects, physics_outcome, worker_client
 from .jobs import engine_python
 from .worker_client import WorkerError
 
@@ -119,6 +119,7 @@ class CROWD_OT_clear(bpy.types.Operator):
         removed = sum(crowd_objects.remove_role(role) for role in roles)
         if 'BAKED' in roles:
             context.scene.trace_pace.result_path = ""
+            physics_outcome.clear(context.scene)
         self.report({'INFO'}, f"Removed {removed} objects")
         return {'FINISHED'}
 

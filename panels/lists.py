@@ -1,6 +1,8 @@
 """UI lists over the scene's objects, filtered to agents / to the active agent's waypoints."""
 import bpy
 
+from ..operators import physics_outcome
+
 
 def _filter(ui_list, items, keep) -> tuple:
     flags = [ui_list.bitflag_filter_item if keep(ob) else 0 for ob in items]
@@ -15,6 +17,9 @@ class CROWD_UL_agents(bpy.types.UIList):
         row.label(text=f"{tp.speed:.2f} m/s")
         row.label(text=f"{tp.height:.2f} m {tp.gender}")
         row.label(text=tp.group or "-")
+        outcome = physics_outcome.list_label(tp.physics)  # after a physics Animate: fell / contacts
+        if outcome is not None:
+            row.label(text=outcome[0], icon=outcome[1])
 
     def filter_items(self, context, data, propname):
         return _filter(self, getattr(data, propname), lambda ob: ob.trace_pace.role == 'AGENT')

@@ -1,4 +1,4 @@
-"""Add-on preferences: which Python runs the engine, and an optional TRACE weights file."""
+"""Add-on preferences: which Python runs the engine, and optional TRACE weights and physics policy files."""
 import bpy
 from bpy.props import StringProperty
 
@@ -15,11 +15,15 @@ class CROWD_AddonPreferences(bpy.types.AddonPreferences):
     trace_weights: StringProperty(
         name="TRACE Weights", subtype='FILE_PATH',
         description="A TRACE .pt weights file. Empty: the model bundled in assets/trace")
+    pace_policy: StringProperty(
+        name="Physics Policy", subtype='FILE_PATH',
+        description="A physics tracker policy .pt file (Motion: Physics). Empty: the one bundled in assets/pace")
 
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "python_path")
         layout.prop(self, "trace_weights")
+        layout.prop(self, "pace_policy")
         layout.operator("crowd.check_engine", icon='CHECKMARK')
 
 

@@ -1,6 +1,7 @@
 """The "Crowd" tab of the 3D viewport sidebar."""
 import bpy
 
+from ..operators import physics_outcome
 from ..operators.authoring import active_agent
 
 
@@ -29,6 +30,10 @@ class CROWD_PT_main(_CrowdPanel, bpy.types.Panel):
             else:
                 layout.label(text=f"{state.progress:.0%} {state.message}")
             layout.label(text="Esc cancels", icon='INFO')
+        elif settings.physics_status:
+            box = layout.box()  # the engine's summary, one clause per line so the sidebar does not clip it
+            for i, part in enumerate(settings.physics_status.split("; ")):
+                box.label(text=part[:1].upper() + part[1:], icon='PHYSICS' if i == 0 else 'BLANK1')
         row = layout.row(align=True)
         row.operator("crowd.export_usd", icon='EXPORT')
         row.operator("crowd.apply_result", icon='IMPORT', text="Apply File")
@@ -53,6 +58,12 @@ class CROWD_PT_agents(_CrowdPanel, bpy.types.Panel):
             col.label(text=agent.name, icon='OUTLINER_OB_EMPTY')
             for prop in ("speed", "height", "gender", "radius", "group"):
                 col.prop(agent.trace_pace, prop)
+            outcome = physics_outcome.lines(agent.trace_pace.physics)
+            if outcome:
+                box = layout.box()
+                box.label(text="Last physics run", icon='PHYSICS')
+                for text, icon in outcome:
+                    box.label(text=text, icon=icon)
 
 
 class CROWD_PT_waypoints(_CrowdPanel, bpy.types.Panel):

@@ -1,7 +1,8 @@
 """The engine as a worker process for the Blender add-on (or any client that speaks JSON lines).
 
     python -m trace_pace_addon.worker --scene SCENE.json --out RESULT.npz --planner orca|trace
-        --motion none|kinematic [--bodies] [--usd OUT.usdc [--instanced]] [--samples N --seed S ...]
+        --motion none|kinematic|physics [--policy FILE] [--bodies] [--usd OUT.usdc [--instanced]]
+        [--samples N --seed S ...]
     python -m trace_pace_addon.worker --from-result IN.npz --out RESULT.npz [--bodies] [--usd OUT.usdc]
 
 stdout carries one JSON object per line: {"progress": f, "message": m} while working, then
@@ -9,7 +10,9 @@ stdout carries one JSON object per line: {"progress": f, "message": m} while wor
 the result file is written atomically, so a cancelled or failed run leaves no result behind.
 `--bodies` adds what a bake needs that Blender cannot compute itself (no engine dependencies there):
 extras `bake_rest_joints` (N, 24, 3) and a skinned body per agent, `bake_body_vertices` (N, V, 3) with
-shared `bake_body_faces`, `bake_body_joint_indices` and `bake_body_joint_weights`.
+shared `bake_body_faces`, `bake_body_joint_indices` and `bake_body_joint_weights`. A physics result also
+gets extras `physics_summary` (the engine's summary lines) and `physics_event_kinds` (the names that
+`physics_event_kind` indexes), so the add-on shows the outcome without importing the engine.
 """
 from __future__ import annotations
 
@@ -45,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--from-result", help="an existing CrowdResult .npz (add bodies or write USD)")
     p.add_argument("--out", required=True, help="CrowdResult .npz to write")
     p.add_argument("--planner", choices=("orca", "trace"), default="orca")
-    p.add_argument("--motion", choices=("none", "kinematic"), default="none")
+    p.add_argument("--motion", choices=("none", "kinematic", "physics"), default="none")
+    p.add_argument("--policy", help="physics tracker weights (default assets/pace/tracker.pt)")
     p.add_argument("--bodies", action="store_true", help="add rest skeletons and skinned bodies for baking")
     p.add_argument("--usd", help="also write the crowd as UsdSkel (.usd, .usda or .usdc)")
     p.add_argument("--instanced", action="store_true")
@@ -81,6 +85,16 @@ def add_bodies(result) -> None:
                          bake_body_joint_weights=np.asarray(weights, dtype=np.float32))
 
 
+def add_physics_summary(result) -> None:
+    """For a physics result: the engine's summary lines (extra `physics_summary`) and the event kind names
+    (`physics_event_kinds`, indexed by `physics_event_kind`), so a client shows them without the engine."""
+    if "physics_fell" not in result.extras:
+        return
+    from .pace.follow import EVENT_KINDS, physics_summary
+    result.extras["physics_summary"] = np.array(physics_summary(result.extras, result.agent_ids), dtype=np.str_)
+    result.extras["physics_event_kinds"] = np.array(EVENT_KINDS, dtype=np.str_)
+
+
 def run(args, progress: Progress) -> Path:
     from .result import CrowdResult
     from .scene import CrowdScene
@@ -92,14 +106,15 @@ def run(args, progress: Progress) -> Path:
         from .pipeline import run_pipeline
         share = 0.9 if (args.usd or args.bodies) else 1.0
         result = run_pipeline(scene, args.planner, args.motion, progress.sub(0.0, share),
-                              planner_options(args) or None)
+                              planner_options(args) or None, policy=args.policy)
     else:
         result = CrowdResult.load(args.from_result)
     if args.bodies:
         if not result.has_motion:
-            raise ValueError("--bodies needs motion: run with --motion kinematic")
+            raise ValueError("--bodies needs motion: run with --motion kinematic or physics")
         progress.report(0.92, "making bodies")
         add_bodies(result)
+    add_physics_summary(result)
     out = result.save(args.out)
     if args.usd:
         from .pipeline import write_usd
