@@ -119,3 +119,21 @@ def test_missing_interpreter_and_dependencies_are_named(tmp_path):
         raise AssertionError("accepted an interpreter without the engine's dependencies")
     except client.WorkerError as e:
         assert "lacks numpy" in str(e) and "torch" in str(e)
+
+
+def test_physics_motion_with_bodies_and_summary_and_missing_policy(tmp_path):
+    from trace_pace_addon.pace.follow import EVENT_KINDS, physics_summary
+    scene = _scene(tmp_path, TWO, duration=2.0)
+    code, lines = _worker("--scene", scene, "--out", "p.npz", "--motion", "physics", "--bodies", cwd=tmp_path)
+    assert code == 0, lines
+    assert any(ln.get("message", "").startswith("physics ") for ln in lines), lines  # the stage's progress
+    result = CrowdResult.load(tmp_path / "p.npz")
+    x = result.extras
+    assert x["physics_fell"].shape == (2,) and x["bake_rest_joints"].shape == (2, 24, 3)
+    assert [str(s) for s in x["physics_summary"]] == physics_summary(x, result.agent_ids)
+    assert [str(k) for k in x["physics_event_kinds"]] == list(EVENT_KINDS)
+
+    code, lines = _worker("--scene", scene, "--out", "q.npz", "--motion", "physics", "--policy",
+                          tmp_path / "nope.pt", cwd=tmp_path)
+    assert code == 1 and str(tmp_path / "nope.pt") in lines[-1]["error"], lines
+    assert not (tmp_path / "q.npz").exists()
