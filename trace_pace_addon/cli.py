@@ -199,11 +199,14 @@ def _delegate(command: str, rest: list[str]) -> int:
     if command == "eval" and target == "trace":
         from .trace.evaluate import main
         return main(rest) or 0
+    if command == "eval" and target == "pacer":
+        from .pace.evaluate import main
+        return main(rest) or 0
     if command == "eval" and target == "orca":
         from .eval_orca import main
         return main(rest) or 0
     print(f"usage: python -m trace_pace_addon {command} "
-          + ("trace|pace --config FILE" if command == "train" else "trace --table orca|real | orca"), file=sys.stderr)
+          + ("trace|pace --config FILE" if command == "train" else "trace --table orca|real | orca | pacer"), file=sys.stderr)
     return 2
 
 

@@ -1,0 +1,238 @@
+"""The physics evaluation in the paper's Table 3 settings: `python -m trace_pace_addon eval pacer`.
+
+Settings (30 characters with random bodies, 10 s rollouts):
+- terrain: procedural terrain (slopes, stairs, rough and uneven ground, blocks; pace/terrains.py), no obstacles;
+- obstacles: flat ground with large box obstacles;
+- crowd: flat ground, 30 agents crossing a 12 m square.
+Rows: the plans followed: "procedural" (PACER's own random training paths, blind to obstacles and other
+agents), "orca" (the ORCA baseline's plans), "trace" (TRACE with the scene's guidance: waypoints, obstacle
+and agent avoidance), each by physics; and "orca, kinematic" (motion matching on the ORCA plans) as the
+reference for the style measures.
+Columns: fail rate (fell, or pelvis 0.5 m off its reference, or touched an obstacle or another agent: the
+paper's definition, with its parts), following error (mean pelvis distance from the plan, m), foot skating
+(mean horizontal speed of a foot in contact, cm per 30 Hz frame), joint-speed distance to the mocap set
+(mean over joints of |mean angular speed - mocap's|, rad/s), root assist (N). PACER's discriminator reward
+needs the AMP stage, which is not trained yet: its column says so.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..motion.database import load_database
+from ..motion.kinematic import animate
+from ..motion.skeleton import quat_conj, quat_mul, quat_to_axis_angle
+from ..scene import CrowdScene
+from ..terrain import Heightfield
+from .follow import follow_plans
+from .reference import random_paths, random_shapes
+from .terrains import training_terrain
+from .world import Obstacle3D
+
+SETTINGS = ("terrain", "obstacles", "crowd")
+PLANS = ("procedural", "orca", "trace")
+PAPER = {  # Table 3 (fail rate, following error, discriminator reward); TRACE rows are the guided ones
+    ("terrain", "procedural"): (0.133, 0.680, 1.950), ("terrain", "trace"): (0.107, 0.111, 2.113),
+    ("obstacles", "procedural"): (0.307, 0.948, 2.278), ("obstacles", "trace"): (0.063, 0.089, 2.521),
+    ("crowd", "procedural"): (0.127, 0.371, 2.320), ("crowd", "trace"): (0.013, 0.071, 2.402),
+}
+FOOT_JOINTS = (7, 8, 10, 11)  # ankles, toes
+
+
+@dataclass
+class PacerEvalOptions:
+    agents: int = 30
+    seconds: float = 10.0
+    scenes: int = 2
+    seed: int = 0
+    settings: tuple = SETTINGS
+    plans: tuple = PLANS
+    policy: Optional[str] = None
+    trace_options: dict = field(default_factory=dict)
+
+
+@dataclass
+class Setting:
+    scene: CrowdScene
+    heightfield: Optional[Heightfield]
+    obstacles: list
+
+
+def _boxes(rng, count, half):
+    boxes = []
+    while len(boxes) < count:
+        c = rng.uniform(-half + 4, half - 4, 2)
+        w, h = rng.uniform(2.0, 5.0, 2)
+        if all(np.abs(c - b[0]).max() > 5.5 for b in boxes):
+            boxes.append((c, (w, h)))
+    return [[[c[0] - w / 2, c[1] - h / 2], [c[0] + w / 2, c[1] - h / 2], [c[0] + w / 2, c[1] + h / 2],
+             [c[0] - w / 2, c[1] + h / 2]] for c, (w, h) in boxes]
+
+
+def _free(point, polygons, margin):
+    from shapely.geometry import Point, Polygon
+    return all(Polygon(p).distance(Point(point)) > margin for p in polygons)
+
+
+def make_setting(kind: str, agents: int, seconds: float, rng: np.random.Generator) -> Setting:
+    half = {"terrain": 14.0, "obstacles": 14.0, "crowd": 6.0}[kind]
+    polygons = _boxes(rng, 7, half) if kind == "obstacles" else []
+    starts: list[np.ndarray] = []
+    while len(starts) < agents:
+        p = rng.uniform(-half, half, 2)
+        if _free(p, polygons, 0.8) and all(np.linalg.norm(p - q) > 1.2 for q in starts):
+            starts.append(p)
+    spec = []
+    for i, p in enumerate(starts):
+        for _ in range(100):  # a goal across the area, off the obstacles
+            goal = -p + rng.uniform(-3, 3, 2) if kind == "crowd" else rng.uniform(-half, half, 2)
+            if _free(goal, polygons, 0.8) and np.linalg.norm(goal - p) > 4.0:
+                break
+        spec.append({"id": f"agent{i}", "position": p.tolist(), "heading": float(np.arctan2(*(goal - p)[::-1])),
+                     "speed": float(rng.uniform(1.0, 1.5)), "waypoints": [{"position": goal.tolist()}]})
+    scene = CrowdScene.from_dict({"version": 1, "duration": seconds, "fps": 30, "seed": int(rng.integers(1 << 30)),
+                                  "agents": spec, "obstacles": [{"polygon": p, "height": 2.0} for p in polygons]})
+    terrain = training_terrain(rng, tiles=5) if kind == "terrain" else None
+    return Setting(scene, terrain, [Obstacle3D(p, 2.0) for p in polygons])
+
+
+def plans_for(kind: str, setting: Setting, rng, options: PacerEvalOptions):
+    scene = setting.scene
+    if kind == "procedural":
+        pos, head = zip(*(random_paths(rng, 1, scene.duration, max_speed=2.0, start=a.position) for a in scene.agents))
+        return np.concatenate(pos), np.concatenate(head)
+    from .. import pipeline
+    result = pipeline.plan(scene, kind, planner_options=options.trace_options if kind == "trace" else None)
+    return result.plan_positions, result.plan_headings
+
+
+# ---------------------------------------------------------------- measures
+
+
+def _angular_speeds(quats: np.ndarray, fps: float) -> np.ndarray:
+    """(..., F, 24, 4) -> (..., F-1, 23) rad/s of every joint's local rotation (pelvis excluded)."""
+    rel = quat_mul(quat_conj(quats[..., :-1, 1:, :]), quats[..., 1:, 1:, :])
+    return np.linalg.norm(quat_to_axis_angle(rel), axis=-1) * fps
+
+
+def mocap_joint_speeds() -> np.ndarray:
+    db = load_database()
+    same_clip = db.clip_index[1:] == db.clip_index[:-1]
+    return _angular_speeds(db.quats, db.fps)[same_clip].mean(axis=0)
+
+
+def style_measures(motion: dict, contacts: np.ndarray, mocap: np.ndarray) -> tuple[float, float]:
+    fps = float(motion["fps"])
+    feet = motion["joint_positions"][:, :, FOOT_JOINTS, :2]
+    speed = np.linalg.norm(np.diff(feet, axis=1), axis=-1)  # m per frame
+    planted = contacts[:, 1:] & contacts[:, :-1]
+    skating = float(speed[planted].mean() * 100) if planted.any() else float("nan")
+    joint = _angular_speeds(motion["joint_quaternions"].astype(np.float64), fps).mean(axis=(0, 1))
+    return skating, float(np.abs(joint - mocap).mean())
+
+
+def following_error(root: np.ndarray, fps: float, plan: np.ndarray, plan_dt: float = 0.1) -> float:
+    idx = np.minimum(np.round(np.arange(plan.shape[1]) * plan_dt * fps).astype(int), root.shape[1] - 1)
+    return float(np.linalg.norm(root[:, idx, :2] - plan, axis=-1).mean())
+
+
+def run(options: PacerEvalOptions, progress=print) -> list[dict]:
+    mocap = mocap_joint_speeds()
+    rows: dict[tuple, list[dict]] = {}
+    for kind in options.settings:
+        for s in range(options.scenes):
+            rng = np.random.default_rng((options.seed, SETTINGS.index(kind), s))
+            setting = make_setting(kind, options.agents, options.seconds, rng)
+            shapes = random_shapes(rng, options.agents)
+            for plan_kind in options.plans:
+                start = time.perf_counter()
+                pos, head = plans_for(plan_kind, setting, rng, options)
+                planned = time.perf_counter() - start
+                out = follow_plans(pos, head, 0.1, shapes, setting.heightfield, setting.obstacles, fps=30,
+                                   seed=s, policy_path=options.policy)
+                touched = np.zeros(options.agents, bool)
+                for e in out["events"]:
+                    if e["kind"] in ("hit_agent", "hit_obstacle"):
+                        touched[e["agent"]] = True
+                skating, joint = style_measures(out, out["foot_contacts"], mocap)
+                rows.setdefault((kind, plan_kind, "physics"), []).append({
+                    "fail": float(np.mean(out["fell"] | out["lost"] | touched)), "fell": float(np.mean(out["fell"])),
+                    "lost": float(np.mean(out["lost"])), "touched": float(np.mean(touched)),
+                    "follow": following_error(out["root_positions"], 30.0, pos), "skating": skating,
+                    "joint_speed": joint, "assist_mean": float(out["assist_force_mean"].mean()),
+                    "assist_max": float(out["assist_force_max"].max()), "plan_s": planned,
+                    "physics_s": float(out["timings"]["physics"])})
+                if plan_kind == "orca":
+                    kin = animate(pos, head, 0.1, shapes, height_at=setting.heightfield.height_at
+                                  if setting.heightfield else None, fps=30, seed=s)
+                    skating_k, joint_k = style_measures(kin, kin["foot_contacts"][..., :4], mocap)
+                    rows.setdefault((kind, "orca", "kinematic"), []).append({
+                        "follow": following_error(kin["root_positions"], 30.0, pos), "skating": skating_k,
+                        "joint_speed": joint_k})
+                progress(f"{kind} scene {s + 1}/{options.scenes}, {plan_kind}: fail "
+                         f"{rows[(kind, plan_kind, 'physics')][-1]['fail']:.2f}")
+    return [{"setting": k[0], "plans": k[1], "motion": k[2],
+             **{m: float(np.nanmean([r[m] for r in v])) for m in v[0]}} for k, v in rows.items()]
+
+
+def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
+    def f(r, key, digits=3):
+        return f"{r[key]:.{digits}f}" if key in r else "-"
+
+    lines = [
+        "# PACER evaluation (the paper's Table 3 settings)", "",
+        f"Command: `{command}`", "",
+        f"{options.scenes} scene(s) per setting x {options.agents} characters with random bodies, "
+        f"{options.seconds:g} s each, seed {options.seed}. Fail = fell, or pelvis 0.5 m off its reference, or touched "
+        "an obstacle or another agent (the paper's definition); its parts are given. Following error: mean pelvis "
+        "distance from the plan (m). Skating: horizontal speed of a planted foot (cm per 30 Hz frame). Joint speed: "
+        "mean over joints of |mean angular speed - the mocap clips'| (rad/s). Assist: root-assist force (N); the "
+        "target is zero. The discriminator reward needs the AMP stage, not trained yet.", "",
+        "| setting | plans | motion | fail (paper) | fell | lost | touched | follow err (paper) | skating | "
+        "joint speed | assist mean / max N | discrim (paper) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        paper = PAPER.get((r["setting"], r["plans"])) if r["motion"] == "physics" else None
+        pf = f" ({paper[0]:.3f})" if paper else ""
+        pe = f" ({paper[1]:.3f})" if paper else ""
+        pd = f"- ({paper[2]:.3f})" if paper else "-"
+        assist = f"{r['assist_mean']:.0f} / {r['assist_max']:.0f}" if "assist_mean" in r else "-"
+        lines.append(f"| {r['setting']} | {r['plans']} | {r['motion']} | {f(r, 'fail')}{pf} | {f(r, 'fell')} | "
+                     f"{f(r, 'lost')} | {f(r, 'touched')} | {f(r, 'follow')}{pe} | {f(r, 'skating', 2)} | "
+                     f"{f(r, 'joint_speed', 2)} | {assist} | {pd} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trace_pace_addon eval pacer", description=__doc__.split("\n\n")[0])
+    p.add_argument("--agents", type=int, default=30)
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--scenes", type=int, default=2, help="scenes per setting")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--settings", default=",".join(SETTINGS))
+    p.add_argument("--plans", default=",".join(PLANS))
+    p.add_argument("--policy", default=None, help="tracker weights (default assets/pace/tracker.pt)")
+    p.add_argument("--out", default=None, help="write the table here (e.g. docs/results/pacer.md)")
+    args = p.parse_args(argv)
+    options = PacerEvalOptions(agents=args.agents, seconds=args.seconds, scenes=args.scenes, seed=args.seed,
+                               settings=tuple(s for s in args.settings.split(",") if s),
+                               plans=tuple(s for s in args.plans.split(",") if s), policy=args.policy)
+    for name, allowed in (("settings", SETTINGS), ("plans", PLANS)):
+        bad = set(getattr(options, name)) - set(allowed)
+        if bad:
+            p.error(f"--{name}: unknown {', '.join(sorted(bad))} (choose from {', '.join(allowed)})")
+    rows = run(options)
+    command = "python -m trace_pace_addon eval pacer " + " ".join(argv if argv is not None else [])
+    text = table(rows, options, command.strip())
+    print(text)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+        print(f"wrote {args.out}")
+    return 0
