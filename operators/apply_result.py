@@ -63,8 +63,8 @@ def apply_result(context, path: str) -> CrowdResult:
     if result.has_motion and "bake_rest_joints" not in result.extras:
         raise ValueError(f"{path}: has no bake data (the engine adds it with --bodies)")
     draw_plans(context, result)
-    if result.has_motion:
+    if result.has_motion:  # a new baked crowd: its physics outcome, or none (forgets the previous one)
         bake.bake_crowd(context, bake_arrays(result))
-    physics_outcome.apply(context.scene, result)  # or forgets an earlier one
+        physics_outcome.apply(context.scene, result)
     context.scene.trace_pace.result_path = str(path)
     return result

@@ -195,6 +195,9 @@ assert len(list_row(bpy.data.objects[a_name])) == 4  # name, speed, body, group:
 # Physics again, then Clear forgets it.
 settings.motion = 'physics'
 assert bpy.ops.crowd.animate() == {'FINISHED'} and settings.physics_status.startswith("physics: ")
+status = settings.physics_status
+assert bpy.ops.crowd.plan() == {'FINISHED'}  # the baked crowd stays, and so does its outcome
+assert settings.physics_status == status and bpy.data.objects[a_name].trace_pace.physics.valid
 assert bpy.ops.crowd.clear() == {'FINISHED'}
 assert settings.physics_status == "" and not any(o.trace_pace.physics.valid for o in bpy.data.objects)
 print("OK")
