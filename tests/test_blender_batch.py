@@ -30,3 +30,12 @@ def test_batch_builds_plans_animates_exports_then_reopens(tmp_path):
 
     out = _batch(tmp_path, "--out", "bad.abc", "--agents", "2", "--duration", "1")
     assert out.returncode == 1 and "must end in .usd" in out.stderr, out.stderr[-2000:]
+
+
+def test_batch_physics_motion_bakes_exports_and_prints_the_outcome(tmp_path):
+    out = _batch(tmp_path, "--out", "crowd.usdc", "--agents", "2", "--duration", "2", "--motion", "physics")
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    assert "2 agents baked" in out.stdout and "batch.py: physics: " in out.stdout and " of 2 fell" in out.stdout
+    from pxr import Usd, UsdSkel
+    stage = Usd.Stage.Open(str(tmp_path / "crowd.usdc"))
+    assert len([p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]) == 2
