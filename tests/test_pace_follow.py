@@ -10,6 +10,7 @@ from trace_pace_addon.pace.env import Tracker
 from trace_pace_addon.pace.follow import DEFAULT_POLICY, follow_plans, physics_summary
 from trace_pace_addon.pace.policy import ActorCritic
 from trace_pace_addon.pace.train import export_policy, load_policy
+from trace_pace_addon.progress import Progress
 from trace_pace_addon.result import CrowdResult
 from trace_pace_addon.scene import CrowdScene
 
@@ -51,27 +52,31 @@ def test_a_collapsing_controller_is_reported_as_a_fall(tmp_path):
     assert out["root_positions"][0, -1, 2] < 0.5  # and it is still there, lying, at the end
 
 
-def test_physics_scene_round_trips_through_result_and_usd(tmp_path, capsys):
-    scene = CrowdScene.from_dict({
-        "version": 1, "duration": 2.0, "fps": 24, "seed": 3,
+def _scene(duration, fps=24):
+    return CrowdScene.from_dict({
+        "version": 1, "duration": duration, "fps": fps, "seed": 3,
         "agents": [{"id": "a", "position": [0, 0], "heading": 0.0, "waypoints": [{"position": [3, 0]}]},
                    {"id": "b", "position": [0, 3], "heading": 0.0, "waypoints": [{"position": [3, 3]}],
                     "body": {"height": 1.6, "gender": "female"}}],
         "obstacles": [{"polygon": [[1.2, 5], [2, 5], [2, 6], [1.2, 6]], "height": 1.0}],
     })
-    result = pipeline.run_pipeline(scene, "orca", "physics")
+
+
+def test_open_loop_physics_round_trips_through_result_and_usd(tmp_path):
+    scene = _scene(2.0)
+    result = pipeline.animate(scene, pipeline.plan(scene, "orca"), "physics")
     frames = result.motion["root_positions"].shape[1]
     assert frames == 2 * 24 + 1 and result.motion["fps"] == 24
     for key in ("physics_fell", "physics_lost", "physics_assist_force_mean", "physics_assist_force_max"):
         assert result.extras[key].shape == (2,)
-    path = result.save(tmp_path / "r.npz")
-    back = CrowdResult.load(path)
-    np.testing.assert_array_equal(back.motion["joint_quaternions"], result.motion["joint_quaternions"])
-    np.testing.assert_array_equal(back.extras["physics_event_kind"], result.extras["physics_event_kind"])
     # The pelvis follows the plan: within 0.3 m of the planned root path at every plan step.
     plan_t = np.arange(result.plan_positions.shape[1]) * result.plan_dt
     pelvis = result.motion["root_positions"][:, np.round(plan_t * 24).astype(int), :2]
     assert np.abs(pelvis - result.plan_positions).max() < 0.3
+    path = result.save(tmp_path / "r.npz")
+    back = CrowdResult.load(path)
+    np.testing.assert_array_equal(back.motion["joint_quaternions"], result.motion["joint_quaternions"])
+    np.testing.assert_array_equal(back.extras["physics_event_kind"], result.extras["physics_event_kind"])
     assert physics_summary(back.extras, back.agent_ids)[0].startswith("physics: ")
 
     usd = pipeline.write_usd(back, tmp_path / "crowd.usdc")
@@ -80,3 +85,21 @@ def test_physics_scene_round_trips_through_result_and_usd(tmp_path, capsys):
     anim = UsdSkel.Animation(next(p for p in stage.Traverse() if p.IsA(UsdSkel.Animation)))
     rotations = np.array(anim.GetRotationsAttr().Get(stage.GetStartTimeCode() + 10))
     assert rotations.shape == (24, 4) and np.isfinite(rotations).all()
+
+
+def test_closed_loop_trace_replans_from_the_simulated_bodies():
+    scene = _scene(6.0, fps=30)
+    messages = []
+    progress = Progress(lambda f, m: messages.append((f, m)))
+    result = pipeline.animate(scene, planner="trace", motion="physics", progress=progress)
+    motion = result.motion
+    assert motion["root_positions"].shape[1] == 6 * 30 + 1
+    # The executed paths are the simulated pelvis, at 10 Hz (TRACE's next history came from the simulation).
+    np.testing.assert_allclose(result.plan_positions[:, 1:], motion["root_positions"][:, 3::3, :2], atol=1e-5)
+    # Both walk to their goals 3 m ahead, across two plans (at 0 s, and at 2 s, which reaches the end).
+    ends = np.linalg.norm(result.plan_positions[:, -1] - [[3, 0], [3, 3]], axis=1)
+    assert ends.max() < 1.0
+    replans = {m for _, m in messages if m.startswith("trace:")}
+    assert replans == {"trace: 2.0 / 6.0 s executed", "trace: 6.0 / 6.0 s executed"}
+    fractions = [f for f, _ in messages]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0

@@ -16,20 +16,23 @@ from .scene import CrowdScene
 
 PLANNERS = ("orca", "trace")
 MOTIONS = ("none", "kinematic", "physics")
+REPLAN_HORIZON = 5.2  # seconds an ORCA plan looks ahead when it replans from simulated states
+REPLAN_EVERY = 2.0
 
 
 class PipelineError(RuntimeError):
     """A stage could not run (missing weights, unknown planner); the message says what to do."""
 
 
-def make_planner(planner: str = "orca", planner_options: Optional[dict] = None):
-    """The loop planner called `planner`, with its options (see trace.planner.DEFAULTS)."""
+def make_planner(planner: str = "orca", planner_options: Optional[dict] = None, replanning: bool = False):
+    """The loop planner called `planner`, with its options (see trace.planner.DEFAULTS). ORCA plans the
+    rest of the scene in one go unless `replanning` (then 5.2 s horizons, like TRACE)."""
     options = dict(planner_options or {})
     if planner == "orca":
         if options:
             raise PipelineError(f"the ORCA planner takes no options, got {', '.join(sorted(options))}")
         from .orca import OrcaPlanner
-        return OrcaPlanner()
+        return OrcaPlanner(horizon=REPLAN_HORIZON if replanning else None)
     if planner == "trace":
         from .trace.planner import TracePlanner
         return TracePlanner(options=options)
@@ -49,14 +52,23 @@ def plan(scene: CrowdScene, planner: str = "orca", progress: Optional[Progress] 
     return result
 
 
-def animate(scene: CrowdScene, result: CrowdResult, motion: str = "kinematic",
-            progress: Optional[Progress] = None, policy: Optional[str] = None) -> CrowdResult:
-    """Full-body motion for every plan: kinematic (motion matching) or physics (PACER-style humanoids in
-    MuJoCo, `policy` = tracker weights, default assets/pace/tracker.pt)."""
-    if motion == "none":
-        return result
+def animate(scene: CrowdScene, result: Optional[CrowdResult] = None, motion: str = "kinematic",
+            progress: Optional[Progress] = None, policy: Optional[str] = None, planner: str = "trace",
+            planner_options: Optional[dict] = None) -> CrowdResult:
+    """Full-body motion: kinematic (motion matching) or physics (PACER-style humanoids in MuJoCo; `policy` =
+    tracker weights, default assets/pace/tracker.pt).
+
+    With a `result`, its plans are given motion as they are (open loop). Without one, the scene is planned
+    with `planner`; physics then runs the closed loop: plan 5.2 s, simulate 2 s, replan from the simulated
+    states, until the scene's duration.
+    """
+    progress = ensure(progress)
     if motion not in MOTIONS:
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
+    if result is None:
+        return run_pipeline(scene, planner, motion, progress, planner_options, policy)
+    if motion == "none":
+        return result
     from .motion.body import BodyShape
     from .terrain import Heightfield
 
@@ -68,11 +80,11 @@ def animate(scene: CrowdScene, result: CrowdResult, motion: str = "kinematic",
                                           height_at=heightfield.height_at if heightfield else None, fps=scene.fps,
                                           seed=scene.seed, progress=progress)
     else:
-        from .pace.follow import follow_plans, obstacles_from_scene, physics_extras
+        from .pace.follow import follow_plans, obstacles_from_scene
         out = follow_plans(result.plan_positions, result.plan_headings, result.plan_dt, shapes, heightfield,
                            obstacles_from_scene(scene), fps=scene.fps, seed=scene.seed, policy_path=policy,
                            progress=progress)
-        result.extras.update(physics_extras(out))
+        result.extras.update(out["extras"])
         result.motion = {k: out[k] for k in MOTION_KEYS + OPTIONAL_MOTION_KEYS}
     result.validate()
     return result
@@ -81,11 +93,23 @@ def animate(scene: CrowdScene, result: CrowdResult, motion: str = "kinematic",
 def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str] = None,
                  progress: Optional[Progress] = None, planner_options: Optional[dict] = None,
                  policy: Optional[str] = None) -> CrowdResult:
-    """Plan every agent of `scene`, then (optionally) give each plan full-body motion."""
+    """Plan every agent of `scene`, then (optionally) give each plan full-body motion; physics runs the
+    closed loop (the planner replans every 2 s from the simulated bodies)."""
     progress = ensure(progress)
     motion = motion or "none"
     if motion not in MOTIONS:
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
+    if motion == "physics":
+        from .loop import run
+        from .pace.follow import PhysicsFollower
+
+        follower = PhysicsFollower(scene, policy_path=policy)
+        result = run(scene, make_planner(planner, planner_options, replanning=True), follower, REPLAN_EVERY,
+                     progress=progress)
+        result.extras.update(follower.extras())
+        result.validate()
+        progress.report(1.0, "done")
+        return result
     plan_share = 0.6 if motion != "none" else 1.0
     result = plan(scene, planner, progress.sub(0.0, plan_share), planner_options)
     result = animate(scene, result, motion, progress.sub(plan_share, 1.0), policy=policy)
