@@ -52,3 +52,45 @@ def plot_scene(scene: CrowdScene, result_or_positions, out_png: str | Path, titl
     fig.savefig(out_png, bbox_inches="tight")
     plt.close(fig)
     return out_png
+
+
+def plot_motion_preview(scene: CrowdScene, result, out_png: str | Path, panels: int = 4) -> Path:
+    """Full-body motion at `panels` instants, 3-D stick figures over the obstacles' footprints; fallen or lost
+    physics agents drawn in red. Returns the PNG path."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .motion.skeleton import PARENTS
+
+    joints = np.asarray(result.motion["joint_positions"], dtype=np.float64)
+    frames = joints.shape[1]
+    failed = np.zeros(len(scene.agents), bool)
+    for key in ("physics_fell", "physics_lost"):
+        if key in result.extras:
+            failed |= np.asarray(result.extras[key], bool)
+    lo, hi = joints[..., :2].reshape(-1, 2).min(0) - 1, joints[..., :2].reshape(-1, 2).max(0) + 1
+    fig = plt.figure(figsize=(4.2 * panels, 4.6), dpi=100)
+    for k, f in enumerate(np.linspace(0, frames - 1, panels).round().astype(int)):
+        ax = fig.add_subplot(1, panels, k + 1, projection="3d")
+        for o in scene.obstacles:
+            ring = np.vstack([o.polygon, o.polygon[:1]])
+            ax.plot(ring[:, 0], ring[:, 1], 0 * ring[:, 0], color="0.3")
+            ax.plot(ring[:, 0], ring[:, 1], 0 * ring[:, 0] + o.height, color="0.6")
+        for i in range(len(scene.agents)):
+            j = joints[i, f]
+            color = "tab:red" if failed[i] else "tab:blue"
+            for c in range(1, 24):
+                ax.plot(*np.stack([j[c], j[PARENTS[c]]]).T, color=color, lw=1.0)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(0, max(2.0, joints[..., 2].max()))
+        ax.set_box_aspect((hi[0] - lo[0], hi[1] - lo[1], max(2.0, joints[..., 2].max())))
+        ax.view_init(elev=25, azim=-60)
+        ax.set_title(f"t = {f / float(result.motion['fps']):.1f} s")
+        ax.set_axis_off()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, bbox_inches="tight")
+    plt.close(fig)
+    return out_png
