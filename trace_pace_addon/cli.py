@@ -7,35 +7,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 from typing import Optional
 
-from .progress import Cancelled, Progress
+from .progress import Cancelled, Progress, TerminalProgress, terminal_progress  # noqa: F401 (TerminalProgress: its old import path)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-class TerminalProgress:
-    """A one-line progress bar on stderr (a line per 10% when stderr is not a terminal)."""
-
-    def __init__(self, stream=sys.stderr):
-        self.stream = stream
-        self.tty = stream.isatty()
-        self.last_decile = -1
-        self.start = time.monotonic()
-
-    def __call__(self, fraction: float, message: str) -> None:
-        elapsed = time.monotonic() - self.start
-        if self.tty:
-            bar = "#" * int(fraction * 30)
-            self.stream.write(f"\r[{bar:<30}] {fraction * 100:5.1f}% {elapsed:6.1f}s {message[:40]:<40}")
-            if fraction >= 1.0:
-                self.stream.write("\n")
-        elif int(fraction * 10) > self.last_decile:
-            self.last_decile = int(fraction * 10)
-            self.stream.write(f"{fraction * 100:5.1f}% {elapsed:6.1f}s {message}\n")
-        self.stream.flush()
 
 
 def planner_options(args) -> dict:
@@ -110,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _progress() -> Progress:
-    return Progress(TerminalProgress())
+    return terminal_progress()
 
 
 def _load_scene(path: str, seed: Optional[int]):
@@ -134,6 +111,8 @@ def _cmd_plan(args, motion: Optional[str]) -> int:
     if motion == "physics":
         from .pace.follow import physics_summary
         print("\n".join(physics_summary(result.extras, result.agent_ids)))
+    from .result_summary import summary_lines
+    print("\n".join(summary_lines(result, scene)))
     if getattr(args, "usd", None):
         print(f"wrote {write_usd(result, args.usd, instanced=args.instanced)}")
     if args.plot:
@@ -193,20 +172,23 @@ def _delegate(command: str, rest: list[str]) -> int:
     if command == "train" and target == "trace":
         from .trace.train import main
         return main(rest) or 0
+    if command == "train" and target == "pace-value":
+        from .pace.value import main
+        return main(rest) or 0
     if command == "train" and target == "pace":
         from .pace.train import main
         return main(rest) or 0
     if command == "eval" and target == "trace":
         from .trace.evaluate import main
         return main(rest) or 0
-    if command == "eval" and target == "pacer":
+    if command == "eval" and target in ("pacer", "system"):
         from .pace.evaluate import main
-        return main(rest) or 0
+        return main(rest, system=target == "system") or 0
     if command == "eval" and target == "orca":
         from .eval_orca import main
         return main(rest) or 0
     print(f"usage: python -m trace_pace_addon {command} "
-          + ("trace|pace --config FILE" if command == "train" else "trace --table orca|real | orca | pacer"), file=sys.stderr)
+          + ("trace|pace --config FILE | pace-value --out FILE" if command == "train" else "trace --table orca|real | orca | pacer | system"), file=sys.stderr)
     return 2
 
 

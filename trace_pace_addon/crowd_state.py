@@ -108,15 +108,31 @@ class CrowdState:
         self.follower_state = segment.follower_state
 
     def _mark_reached(self, positions: np.ndarray, times: np.ndarray) -> None:
-        # Waypoints are taken in order; each one counts if any frame of the segment came within REACHED
-        # (the rule the TRACE planner always used), reached at the first such frame.
+        # Waypoints are taken in order; each one counts if a frame of the segment came within REACHED (the
+        # rule the TRACE planner always used), reached at the first such frame; the next one can be reached
+        # from that frame on (not before it), so reached times never go back.
         for i, agent in enumerate(self.scene.agents):
+            first = 0
             while len(self.reached[i]) < len(agent.waypoints):
-                d = np.linalg.norm(positions[i] - np.asarray(agent.waypoints[len(self.reached[i])].position), axis=-1)
-                within = np.flatnonzero(d <= REACHED)
+                target = np.asarray(agent.waypoints[len(self.reached[i])].position)
+                within = np.flatnonzero(np.linalg.norm(positions[i, first:] - target, axis=-1) <= REACHED)
                 if not len(within):
                     break
-                self.reached[i].append(float(times[within[0]]))
+                first += int(within[0])
+                self.reached[i].append(float(times[first]))
+
+    def closest_approaches(self) -> list[list[float]]:
+        """Per agent, for each of its waypoints, the executed path's closest distance to it from the frame
+        the last reached waypoint before it was reached (frame 0 when none was) to now."""
+        out = []
+        for i, agent in enumerate(self.scene.agents):
+            dists = []
+            for k, w in enumerate(agent.waypoints):
+                before = min(k, len(self.reached[i]))  # reached waypoints before this one
+                first = int(round(self.reached[i][before - 1] / self.dt)) if before else 0
+                dists.append(float(np.linalg.norm(self.positions[i, first:] - np.asarray(w.position), axis=-1).min()))
+            out.append(dists)
+        return out
 
     def step_velocities(self) -> np.ndarray:
         """(N, 2) velocity over the last executed frame (zero at t = 0)."""

@@ -23,7 +23,7 @@ from typing import Optional
 
 import numpy as np
 
-from .progress import Progress, ensure
+from .progress import Progress, terminal_progress
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = REPO_ROOT / "docs" / "results" / "orca_baseline.md"
@@ -229,9 +229,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     parser.add_argument("--eth-ucy-root", help="ETH/UCY data folder (default ../shared/data/eth_ucy)")
     parser.add_argument("--out", default=str(DEFAULT_OUT), help="markdown file to write")
     args = parser.parse_args(argv)
-    from .cli import TerminalProgress
-
-    progress = ensure(Progress(TerminalProgress()))
+    progress = terminal_progress()
     started = time.monotonic()
     eth_rows = eval_eth_ucy(args.eth_ucy_root, progress.sub(0.0, 0.6))
     maps = eval_orca_maps(Path(args.orca_maps), progress.sub(0.6, 1.0))

@@ -32,6 +32,11 @@ Follower: `progress_share` (float, the part of each plan-and-follow step's progr
 
 Waypoints count as reached where the executed path comes within crowd_state.REACHED, so every planner
 sees the same progress through an agent's waypoints (`state.next_waypoints()`), whatever executed it.
+
+`run` puts into the CrowdResult (see result.py): the executed path as `plan_positions` / `plan_headings`;
+what the plans asked for over the same instants as `planned_positions` / `planned_headings` (each plan's
+frames that its follower was given; equal to the executed path for PlanFollower); every plan in full as
+`plans`; each waypoint's reached time and closest approach as `waypoints`; the followers' events as `events`.
 """
 from __future__ import annotations
 
@@ -42,7 +47,7 @@ import numpy as np
 
 from .crowd_state import CrowdState, Plan, Segment
 from .progress import Progress, ensure
-from .result import MOTION_FRAME_KEYS, CrowdResult
+from .result import MOTION_FRAME_KEYS, CrowdResult, Events, Plans, Waypoints
 from .scene import CrowdScene
 
 
@@ -60,10 +65,14 @@ class Follower(Protocol):
 
 @dataclass
 class Execution:
-    """A finished run: the final state, every plan's extras stacked (plans, ...), the joined motion."""
+    """A finished run: the final state, every plan's extras stacked (plans, ...), the joined motion, what
+    the plans asked for over the executed instants (N, T, 2) / (N, T) (frame 0 the start), and every plan."""
     state: CrowdState
     plan_extras: dict
     motion: dict
+    planned_positions: Optional[np.ndarray] = None
+    planned_headings: Optional[np.ndarray] = None
+    plans: Optional[Plans] = None
 
 
 def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_every: float = 2.0,
@@ -73,6 +82,8 @@ def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_ever
     total = int(round(scene.duration / state.dt))
     every = max(1, int(round(replan_every / state.dt)))
     extras, motions = [], []
+    planned = [(state.positions, state.headings)]  # frame 0, then each plan's followed frames
+    starts, plan_positions, plan_headings = [], [], []
     while state.steps < total:
         left = total - state.steps
         # this step's share of the run's progress, split between planning and following
@@ -83,6 +94,10 @@ def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_ever
             raise ValueError(f"planner {planner.name}: plans at {plan.dt} s steps, the loop runs at {state.dt} s")
         # a plan that reaches the end of the scene is followed to the end (the TRACE planner always did)
         keep = left if plan.steps >= left else min(every, plan.steps)
+        starts.append(state.time)
+        plan_positions.append(np.asarray(plan.positions))
+        plan_headings.append(np.asarray(plan.headings))
+        planned.append((plan_positions[-1][:, :keep], plan_headings[-1][:, :keep]))
         segment = follower.follow(plan, state, keep * state.dt, progress.sub(mid, hi))
         if segment.positions.shape[1] != keep:
             raise ValueError(f"follower: asked for {keep} frames, executed {segment.positions.shape[1]}")
@@ -91,17 +106,37 @@ def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_ever
         extras.append(plan.extras)
         motions.append(segment.motion)
         progress.report(state.steps / total, f"{planner.name}: {state.time:.1f} / {scene.duration:.1f} s executed")
-    return Execution(state=state, plan_extras=_stack(extras), motion=_join(motions))
+    return Execution(state=state, plan_extras=_stack(extras), motion=_join(motions),
+                     planned_positions=np.concatenate([p for p, _ in planned], 1),
+                     planned_headings=np.concatenate([h for _, h in planned], 1),
+                     plans=Plans.stack(starts, plan_positions, plan_headings))
 
 
 def run(scene: CrowdScene, planner: Planner, follower: Follower, replan_every: float = 2.0,
         progress: Optional[Progress] = None) -> CrowdResult:
     """The executed paths (and motion, where the follower gives it) of every agent from t = 0 to the
-    scene's duration at 10 Hz, as a CrowdResult."""
+    scene's duration at 10 Hz, with the planned paths, every plan, waypoints reached and events, as a
+    CrowdResult (see the module docstring)."""
     done = execute(scene, planner, follower, replan_every, progress)
-    return CrowdResult(agent_ids=scene.agent_ids, plan_dt=done.state.dt, plan_positions=done.state.positions,
-                       plan_headings=done.state.headings, planner=planner.name, seed=scene.seed,
-                       motion=done.motion, extras=done.plan_extras)
+    state = done.state
+    return CrowdResult(agent_ids=scene.agent_ids, plan_dt=state.dt, plan_positions=state.positions,
+                       plan_headings=state.headings, planner=planner.name, seed=scene.seed,
+                       motion=done.motion, extras=done.plan_extras, planned_positions=done.planned_positions,
+                       planned_headings=done.planned_headings, waypoints=waypoint_record(state),
+                       events=Events.from_list(state.events), plans=done.plans)
+
+
+def waypoint_record(state: CrowdState) -> Waypoints:
+    """Every agent's waypoints with the state's reached times (NaN = not yet) and closest approaches."""
+    rows = []
+    closest = state.closest_approaches()
+    for i, agent in enumerate(state.scene.agents):
+        for k, w in enumerate(agent.waypoints):
+            rows.append((i, w.position, np.nan if w.time is None else w.time,
+                         state.reached[i][k] if k < len(state.reached[i]) else np.nan, closest[i][k]))
+    return Waypoints(agent=[r[0] for r in rows], positions=np.array([r[1] for r in rows], float).reshape(-1, 2),
+                     target_times=[r[2] for r in rows], reached_times=[r[3] for r in rows],
+                     closest=[r[4] for r in rows])
 
 
 def _stack(per_plan: list[dict]) -> dict:

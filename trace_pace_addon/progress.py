@@ -1,6 +1,9 @@
-"""One progress/cancel channel for every long job (planning, simulation, baking, data generation)."""
+"""One progress/cancel channel for every long job (planning, simulation, baking, data generation), and the
+terminal's progress printer that the command line and the evaluators report through."""
 from __future__ import annotations
 
+import sys
+import time
 from typing import Callable, Optional
 
 
@@ -39,3 +42,30 @@ class Progress:
 def ensure(progress: Optional[Progress]) -> Progress:
     """A silent Progress when the caller passed none, so jobs can always call report()."""
     return progress if progress is not None else Progress()
+
+
+class TerminalProgress:
+    """A one-line progress bar on stderr (a line per 10% when stderr is not a terminal)."""
+
+    def __init__(self, stream=None):
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = self.stream.isatty()
+        self.last_decile = -1
+        self.start = time.monotonic()
+
+    def __call__(self, fraction: float, message: str) -> None:
+        elapsed = time.monotonic() - self.start
+        if self.tty:
+            bar = "#" * int(fraction * 30)
+            self.stream.write(f"\r[{bar:<30}] {fraction * 100:5.1f}% {elapsed:6.1f}s {message[:40]:<40}")
+            if fraction >= 1.0:
+                self.stream.write("\n")
+        elif int(fraction * 10) > self.last_decile:
+            self.last_decile = int(fraction * 10)
+            self.stream.write(f"{fraction * 100:5.1f}% {elapsed:6.1f}s {message}\n")
+        self.stream.flush()
+
+
+def terminal_progress() -> Progress:
+    """A Progress that prints to the terminal (TerminalProgress)."""
+    return Progress(TerminalProgress())

@@ -1,7 +1,22 @@
 """CrowdResult: the one output contract, a versioned `.npz` of plain arrays (never pickled).
 
-Plan keys are always present; motion keys come with `animate`. Every array is checked for shape and
-finiteness on save and load, so a truncated or hand-edited file is rejected with the key that is wrong.
+Paths, all at the plan rate (`plan_dt`, 10 Hz), frame 0 at t = 0, T = duration / plan_dt + 1 frames:
+  * `plan_positions` (N, T, 2), `plan_headings` (N, T): the EXECUTED root path of every agent, what its body
+    did (the follower's path; for the open loop, where the follower executes the plan, the plan itself).
+    Motion, bake curves and metrics read it. (The name is version 1's, kept so that every reader still works.)
+  * `planned_positions`, `planned_headings` (same shapes, optional): what the planners asked for over the
+    same instants: frame 0 the start, then for every replan the frames of its plan that the follower was
+    given. Equal to the executed path for the open loop; they part where a body does not follow exactly.
+  * `plans` (optional, `Plans`): every plan in full (e.g. TRACE's 5.2 s), as planned at each replan.
+Per agent outcome (optional; None = not recorded, e.g. a version-1 file):
+  * `waypoints` (`Waypoints`): every waypoint of every agent with the time the executed path reached it
+    (NaN = missed) and its closest approach;
+  * `events` (`Events`): what followers reported (falls, lost paths, contacts), kinds as int codes into
+    `Events.kinds` (saved too; EVENT_KINDS first, in that order).
+Plan keys are always present; motion keys come with `animate`; `extras` keeps any other arrays a stage
+wants (per-plan losses, `physics_*`, and for now the worker's `bake_*` arrays, checked by BAKE_EXTRAS).
+Every array is checked for shape and finiteness on save and load, so a truncated or hand-edited file is
+rejected with the key that is wrong. Version-1 files load (without the optional parts).
 """
 from __future__ import annotations
 
@@ -11,30 +26,223 @@ from typing import Optional
 
 import numpy as np
 
-RESULT_VERSION = 1
+RESULT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 MOTION_KEYS = ("fps", "joint_names", "root_positions", "joint_quaternions", "joint_positions", "body_shapes")
 OPTIONAL_MOTION_KEYS = ("foot_contacts",)  # (N, F, 4) contact flags, when the motion stage gives them
 MOTION_FRAME_KEYS = ("root_positions", "joint_quaternions", "joint_positions", "foot_contacts")  # (N, F, ...)
+# Event kinds a follower reports (pace.follow.EVENT_KINDS): codes 0.. in this order; other kinds get later codes.
+EVENT_KINDS = ("fell", "lost", "hit_obstacle", "hit_agent")
+# What a bake needs that Blender cannot compute (the worker's --bodies), kept in `extras` under these names:
+# V body vertices, F faces, k joint influences per vertex.
+BAKE_EXTRAS = {"bake_rest_joints": ("N", 24, 3), "bake_body_vertices": ("N", "V", 3), "bake_body_faces": ("F", 3),
+               "bake_body_joint_indices": ("V", "k"), "bake_body_joint_weights": ("V", "k")}
 
 
 class ResultError(ValueError):
     """A CrowdResult that does not hold together; the message names the key."""
 
 
+def _array(value, dtype) -> np.ndarray:
+    return np.asarray(value, dtype=dtype)
+
+
+def _check_finite(key: str, arr: np.ndarray) -> None:
+    if not np.isfinite(arr).all():
+        raise ResultError(f"{key}: contains non-finite values")
+
+
+@dataclass
+class Waypoints:
+    """Every agent's waypoints, flattened in agent then waypoint order (W rows), with what the run did.
+
+    `reached_times`: when the executed path first came within crowd_state.REACHED of it (in order: a
+    waypoint counts only after the one before it), NaN where it never did. `closest`: the executed path's
+    closest distance to it from the frame the one before it was reached (t = 0 for the first) to the end.
+    `target_times`: the scene's time for it, NaN for an untimed one.
+    """
+    agent: np.ndarray  # (W,) int agent index
+    positions: np.ndarray  # (W, 2) world metres
+    target_times: np.ndarray  # (W,) seconds, NaN = untimed
+    reached_times: np.ndarray  # (W,) seconds, NaN = missed
+    closest: np.ndarray  # (W,) metres
+
+    KEYS = ("agent", "positions", "target_times", "reached_times", "closest")  # saved as waypoint_<key>
+
+    def __post_init__(self):
+        self.agent = _array(self.agent, np.int64).reshape(-1)
+        self.positions = _array(self.positions, np.float64)
+        if self.positions.size == 0:
+            self.positions = self.positions.reshape(0, 2)
+        for key in ("target_times", "reached_times", "closest"):
+            setattr(self, key, _array(getattr(self, key), np.float64))
+
+    def validate(self, n: int) -> None:
+        w = len(self.agent)
+        if np.any((self.agent < 0) | (self.agent >= n)):
+            raise ResultError(f"waypoint_agent: agent indices must be in 0..{n - 1}")
+        if np.any(np.diff(self.agent) < 0):
+            raise ResultError("waypoint_agent: rows must be in agent order")
+        if self.positions.shape != (w, 2):
+            raise ResultError(f"waypoint_positions: expected shape ({w}, 2), got {self.positions.shape}")
+        _check_finite("waypoint_positions", self.positions)
+        for key in ("target_times", "reached_times", "closest"):
+            arr = getattr(self, key)
+            if arr.shape != (w,):
+                raise ResultError(f"waypoint_{key}: expected shape ({w},), got {arr.shape}")
+        _check_finite("waypoint_closest", self.closest)
+        if np.any(self.closest < 0):
+            raise ResultError("waypoint_closest: distances must be non-negative")
+        if np.isinf(self.reached_times).any() or np.isinf(self.target_times).any():
+            raise ResultError("waypoint_reached_times / waypoint_target_times: infinite (use NaN for none)")
+
+    def of(self, agent: int) -> np.ndarray:
+        """Row indices of one agent's waypoints, in order."""
+        return np.flatnonzero(self.agent == agent)
+
+    @property
+    def reached(self) -> np.ndarray:
+        return np.isfinite(self.reached_times)
+
+
+@dataclass
+class Events:
+    """What followers reported, one row per event in report order: agent, kind code, time, position."""
+    agent: np.ndarray  # (E,) int
+    kind: np.ndarray  # (E,) int code into `kinds`
+    time: np.ndarray  # (E,) seconds
+    position: np.ndarray  # (E, 2) world metres
+    kinds: tuple = EVENT_KINDS  # code -> name; EVENT_KINDS first
+
+    KEYS = ("agent", "kind", "time", "position")  # saved as event_<key>, `kinds` as event_kind_names
+
+    def __post_init__(self):
+        self.agent = _array(self.agent, np.int64).reshape(-1)
+        self.kind = _array(self.kind, np.int64).reshape(-1)
+        self.time = _array(self.time, np.float64).reshape(-1)
+        self.position = _array(self.position, np.float64)
+        if self.position.size == 0:
+            self.position = self.position.reshape(0, 2)
+        self.kinds = tuple(str(k) for k in self.kinds)
+
+    @classmethod
+    def from_list(cls, events) -> "Events":
+        """From objects with agent, kind (str), time and position ((x, y); a 3-D position keeps x, y),
+        e.g. crowd_state.AgentEvent."""
+        kinds = list(EVENT_KINDS)
+        for e in events:
+            if str(e.kind) not in kinds:
+                kinds.append(str(e.kind))
+        return cls(agent=[int(e.agent) for e in events], kind=[kinds.index(str(e.kind)) for e in events],
+                   time=[float(e.time) for e in events],
+                   position=np.array([tuple(e.position)[:2] for e in events], dtype=np.float64).reshape(-1, 2),
+                   kinds=tuple(kinds))
+
+    def validate(self, n: int) -> None:
+        e = len(self.agent)
+        for key in ("kind", "time"):
+            if getattr(self, key).shape != (e,):
+                raise ResultError(f"event_{key}: expected shape ({e},), got {getattr(self, key).shape}")
+        if self.position.shape != (e, 2):
+            raise ResultError(f"event_position: expected shape ({e}, 2), got {self.position.shape}")
+        if np.any((self.agent < 0) | (self.agent >= n)):
+            raise ResultError(f"event_agent: agent indices must be in 0..{n - 1}")
+        if self.kinds[:len(EVENT_KINDS)] != EVENT_KINDS or len(set(self.kinds)) != len(self.kinds):
+            raise ResultError(f"event_kind_names: must start with {', '.join(EVENT_KINDS)} and be unique")
+        if np.any((self.kind < 0) | (self.kind >= len(self.kinds))):
+            raise ResultError(f"event_kind: codes must be in 0..{len(self.kinds) - 1} (event_kind_names)")
+        _check_finite("event_time", self.time)
+        _check_finite("event_position", self.position)
+
+    def __len__(self) -> int:
+        return len(self.agent)
+
+    def names(self) -> list[str]:
+        """Each event's kind name."""
+        return [self.kinds[int(k)] for k in self.kind]
+
+    def of(self, agent: int, kind: Optional[str] = None) -> np.ndarray:
+        """Row indices of one agent's events (of one kind), in report order."""
+        mask = self.agent == agent
+        if kind is not None:
+            mask &= self.kind == (self.kinds.index(kind) if kind in self.kinds else -1)
+        return np.flatnonzero(mask)
+
+
+@dataclass
+class Plans:
+    """Every plan of a run in full: plan p was made at `start_times[p]`, its frame k is at start + (k + 1) dt.
+    Plans shorter than the longest are padded with NaN after their `steps[p]` frames."""
+    start_times: np.ndarray  # (P,) seconds
+    steps: np.ndarray  # (P,) int frames of each plan
+    positions: np.ndarray  # (P, N, H, 2)
+    headings: np.ndarray  # (P, N, H)
+
+    KEYS = ("start_times", "steps", "positions", "headings")  # saved as plans_<key>
+
+    def __post_init__(self):
+        self.start_times = _array(self.start_times, np.float64).reshape(-1)
+        self.steps = _array(self.steps, np.int64).reshape(-1)
+        self.positions = _array(self.positions, np.float32)
+        self.headings = _array(self.headings, np.float32)
+
+    @classmethod
+    def stack(cls, start_times, positions: list, headings: list) -> "Plans":
+        """From per-plan (N, T_p, 2) positions and (N, T_p) headings of varying T_p."""
+        steps = [p.shape[1] for p in positions]
+        h = max(steps, default=0)
+        n = positions[0].shape[0] if positions else 0
+        pos = np.full((len(steps), n, h, 2), np.nan, np.float32)
+        head = np.full((len(steps), n, h), np.nan, np.float32)
+        for k, (p, a) in enumerate(zip(positions, headings)):
+            pos[k, :, :p.shape[1]] = p
+            head[k, :, :a.shape[1]] = a
+        return cls(start_times=start_times, steps=steps, positions=pos, headings=head)
+
+    def validate(self, n: int) -> None:
+        p = len(self.start_times)
+        if self.steps.shape != (p,):
+            raise ResultError(f"plans_steps: expected shape ({p},), got {self.steps.shape}")
+        if self.positions.ndim != 4 or self.positions.shape[:2] != (p, n) or self.positions.shape[3] != 2:
+            raise ResultError(f"plans_positions: expected shape ({p}, {n}, H, 2), got {self.positions.shape}")
+        if self.headings.shape != self.positions.shape[:3]:
+            raise ResultError(f"plans_headings: expected shape {self.positions.shape[:3]}, got {self.headings.shape}")
+        h = self.positions.shape[2]
+        if np.any((self.steps < 1) | (self.steps > h)):
+            raise ResultError(f"plans_steps: each plan must have 1..{h} frames")
+        _check_finite("plans_start_times", self.start_times)
+        frames = np.arange(h)[None, :] < self.steps[:, None]  # (P, H) frames that exist
+        for key, arr in (("plans_positions", self.positions), ("plans_headings", self.headings)):
+            _check_finite(key, np.moveaxis(arr, 1, 2)[frames])  # the padding after `steps` may be NaN
+
+
+_PARTS = (("waypoints", Waypoints, "waypoint_"), ("events", Events, "event_"), ("plans", Plans, "plans_"))
+
+
 @dataclass
 class CrowdResult:
     agent_ids: list[str]
     plan_dt: float
-    plan_positions: np.ndarray  # (N, T, 2) world metres
+    plan_positions: np.ndarray  # (N, T, 2) world metres: the executed path (see the module docstring)
     plan_headings: np.ndarray  # (N, T) radians
     planner: str = ""
     seed: int = 0
     motion: dict = field(default_factory=dict)  # MOTION_KEYS when animated
-    extras: dict = field(default_factory=dict)  # other arrays a stage wants to keep (losses, events)
+    extras: dict = field(default_factory=dict)  # other arrays a stage wants to keep (losses, physics_*, bake_*)
+    planned_positions: Optional[np.ndarray] = None  # (N, T, 2) what the plans asked for; None = as executed
+    planned_headings: Optional[np.ndarray] = None  # (N, T)
+    waypoints: Optional[Waypoints] = None  # None = not recorded
+    events: Optional[Events] = None  # None = not recorded
+    plans: Optional[Plans] = None  # None = not recorded
+    version: int = RESULT_VERSION  # the file version it was read from (RESULT_VERSION when made here)
 
     def __post_init__(self):
         self.plan_positions = np.asarray(self.plan_positions, dtype=np.float32)
         self.plan_headings = np.asarray(self.plan_headings, dtype=np.float32)
+        if self.planned_positions is not None:
+            self.planned_positions = np.asarray(self.planned_positions, dtype=np.float32)
+        if self.planned_headings is not None:
+            self.planned_headings = np.asarray(self.planned_headings, dtype=np.float32)
         self.validate()
 
     @property
@@ -44,6 +252,19 @@ class CrowdResult:
     @property
     def has_motion(self) -> bool:
         return bool(self.motion)
+
+    @property
+    def executed_positions(self) -> np.ndarray:
+        """(N, T, 2) the executed root path (= plan_positions, version 1's name for it)."""
+        return self.plan_positions
+
+    @property
+    def executed_headings(self) -> np.ndarray:
+        return self.plan_headings
+
+    def bake_data(self) -> dict:
+        """The worker's bake arrays (BAKE_EXTRAS) without their `bake_` prefix, {} when it added none."""
+        return {k[len("bake_"):]: self.extras[k] for k in BAKE_EXTRAS if k in self.extras}
 
     def validate(self) -> None:
         n = len(self.agent_ids)
@@ -57,10 +278,44 @@ class CrowdResult:
         if h.shape != p.shape[:2]:
             raise ResultError(f"plan_headings: expected shape {p.shape[:2]}, got {h.shape}")
         for key, arr in (("plan_positions", p), ("plan_headings", h)):
-            if not np.isfinite(arr).all():
-                raise ResultError(f"{key}: contains non-finite values")
+            _check_finite(key, arr)
+        if (self.planned_positions is None) != (self.planned_headings is None):
+            given, absent = (("planned_positions", "planned_headings") if self.planned_headings is None
+                             else ("planned_headings", "planned_positions"))
+            raise ResultError(f"{absent}: missing ({given} is given; give both or neither)")
+        if self.planned_positions is not None:
+            for key, arr, shape in (("planned_positions", self.planned_positions, p.shape),
+                                    ("planned_headings", self.planned_headings, h.shape)):
+                if arr.shape != shape:
+                    raise ResultError(f"{key}: expected shape {shape} (as plan_positions), got {arr.shape}")
+                _check_finite(key, arr)
+        for name, kind, _ in _PARTS:
+            part = getattr(self, name)
+            if part is not None:
+                if not isinstance(part, kind):
+                    raise ResultError(f"{name}: expected a result.{kind.__name__}, got {type(part).__name__}")
+                part.validate(n)
         if self.motion:
             self._validate_motion(n)
+        self._validate_bake(n)
+
+    def _validate_bake(self, n: int) -> None:
+        sizes = {"N": n}
+        for key, expect in BAKE_EXTRAS.items():
+            if key not in self.extras:
+                continue
+            arr = np.asarray(self.extras[key])
+            if arr.ndim != len(expect):
+                raise ResultError(f"{key}: expected {len(expect)} dimensions {expect}, got shape {arr.shape}")
+            for size, want in zip(arr.shape, expect):
+                want = sizes.setdefault(want, size) if isinstance(want, str) else want
+                if size != want:
+                    raise ResultError(f"{key}: expected shape {expect} with N = {n}, got {arr.shape}")
+            if not np.isfinite(arr).all():
+                raise ResultError(f"{key}: contains non-finite values")
+        faces = self.extras.get("bake_body_faces")
+        if faces is not None and "V" in sizes and np.size(faces) and (np.min(faces) < 0 or np.max(faces) >= sizes["V"]):
+            raise ResultError(f"bake_body_faces: vertex indices must be in 0..{sizes['V'] - 1}")
 
     def _validate_motion(self, n: int) -> None:
         m = self.motion
@@ -98,6 +353,14 @@ class CrowdResult:
             "planner": np.array(self.planner, dtype=np.str_),
             "seed": np.int64(self.seed),
         }
+        if self.planned_positions is not None:
+            arrays.update(planned_positions=self.planned_positions, planned_headings=self.planned_headings)
+        for name, kind, prefix in _PARTS:
+            part = getattr(self, name)
+            if part is not None:
+                arrays.update({prefix + k: getattr(part, k) for k in kind.KEYS})
+        if self.events is not None:
+            arrays["event_kind_names"] = np.array(self.events.kinds, dtype=np.str_)
         for k, v in self.motion.items():
             arrays[k] = np.asarray(v, dtype=np.str_ if k == "joint_names" else None)
         for k, v in self.extras.items():
@@ -120,16 +383,35 @@ class CrowdResult:
             for key in ("version", "agent_ids", "plan_dt", "plan_positions", "plan_headings"):
                 if key not in z.files:
                     raise ResultError(f"{key}: missing from {path}")
-            version = int(z["version"])
-            if version != RESULT_VERSION:
-                raise ResultError(f"version: unknown result version {version}")
+            try:
+                version = int(z["version"])
+            except (TypeError, ValueError):
+                raise ResultError(f"version: not a version number in {path}") from None
+            if version not in READABLE_VERSIONS:
+                raise ResultError(f"version: unknown result version {version} (this engine reads "
+                                  f"{', '.join(map(str, READABLE_VERSIONS))})")
             motion = {k: z[k] for k in MOTION_KEYS + OPTIONAL_MOTION_KEYS if k in z.files}
             if "fps" in motion:
                 motion["fps"] = float(motion["fps"])
             if "joint_names" in motion:
                 motion["joint_names"] = [str(s) for s in motion["joint_names"]]
             extras = {k[len("extra_"):]: z[k] for k in z.files if k.startswith("extra_")}
+            parts = {}
+            for name, kind, prefix in _PARTS:
+                keys = [prefix + k for k in kind.KEYS] + (["event_kind_names"] if kind is Events else [])
+                present = [k for k in keys if k in z.files]
+                if not present:
+                    continue
+                missing = [k for k in keys if k not in z.files]
+                if missing:
+                    raise ResultError(f"{missing[0]}: missing from {path} (it has {present[0]})")
+                values = {k: z[prefix + k] for k in kind.KEYS}
+                if kind is Events:
+                    values["kinds"] = tuple(str(s) for s in z["event_kind_names"])
+                parts[name] = kind(**values)
+            planned = {k: z[k] for k in ("planned_positions", "planned_headings") if k in z.files}
             return cls(agent_ids=[str(s) for s in z["agent_ids"]], plan_dt=float(z["plan_dt"]),
                        plan_positions=z["plan_positions"], plan_headings=z["plan_headings"],
                        planner=str(z["planner"]) if "planner" in z.files else "",
-                       seed=int(z["seed"]) if "seed" in z.files else 0, motion=motion, extras=extras)
+                       seed=int(z["seed"]) if "seed" in z.files else 0, motion=motion, extras=extras,
+                       version=version, **planned, **parts)

@@ -6,12 +6,11 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-from ..progress import Progress
+from ..progress import Progress, terminal_progress
 
 
 def _progress() -> Progress:
-    from ..cli import TerminalProgress
-    return Progress(TerminalProgress())
+    return terminal_progress()
 
 
 def build_parser() -> argparse.ArgumentParser:

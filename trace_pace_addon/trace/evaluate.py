@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from .. import maps, metrics
-from ..progress import Progress
+from ..progress import Progress, terminal_progress
 from . import guidance as G
 from .diffusion import Schedule
 from .config import TraceConfig
@@ -484,8 +484,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     args = p.parse_args(argv)
     args.cfg_weights = [float(w) for w in args.cfg_weights.split(",")]
     torch.set_num_threads(args.threads)
-    from ..cli import TerminalProgress
-    progress = Progress(TerminalProgress())
+    progress = terminal_progress()
     text = (table_orca if args.table == "orca" else table_real)(args, progress)
     command = "python -m trace_pace_addon eval trace " + " ".join(argv if argv is not None else sys.argv[1:])
     out = Path(args.out or REPO / "docs" / "results" / f"trace_{args.table}.md")
