@@ -43,7 +43,7 @@ def crowd_rtf(policy_path, agents: int, seconds: float) -> None:
 def training_rate(policy_path, steps: int = 100) -> None:
     env = TrackingEnv(EnvConfig(num_envs=32, clips_per_body=2))
     policy, meta = load_tracker(policy_path)
-    env.assist = float(meta.get("assist", 0.0))
+    env.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
     obs = env.reset()
     start = time.perf_counter()
     for _ in range(steps):

@@ -18,7 +18,7 @@ from trace_pace_addon.scene import CrowdScene
 def test_bundled_policy_loads_without_pickle_and_matches_the_tracker():
     policy, meta = load_policy(DEFAULT_POLICY)
     assert policy.obs_size == Tracker.OBS_SIZE and policy.act_size == Tracker.ACT_SIZE
-    assert 0.0 <= meta["assist"] <= 1.0 and meta["samples"] > 0
+    assert 0.0 <= meta["assist"] <= meta["run_assist"] <= 1.0 and meta["samples"] > 0
 
 
 def test_standing_humanoid_does_not_fall_for_two_seconds():

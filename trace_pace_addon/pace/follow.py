@@ -3,8 +3,8 @@
 Each plan is first given kinematic motion (`motion.kinematic`: motion matching on the terrain); the
 tracking policy then drives the humanoid's PD targets around that reference while MuJoCo resolves
 contacts with the terrain, the obstacles and the other humanoids. The root assist is applied at the
-level the policy was trained down to (`assist` in the policy file) and reported in newtons; the goal
-of training is zero.
+policy file's `run_assist` level (calibrated when the policy was bundled: the lowest level at which it
+does not fall; `train.calibrate_assist`) and reported in newtons; the goal of training is zero.
 
 Two ways in, one simulation (`PhysicsSim`):
 - `follow_plans`: whole plans at once (open loop: `animate --motion physics` after a plan, `eval pacer`);
@@ -80,7 +80,7 @@ class PhysicsSim:
     def __init__(self, shapes: Sequence[BodyShape], heightfield: Optional[Heightfield] = None,
                  obstacles: Sequence[Obstacle3D] = (), policy_path=None, seed: int = 0):
         self.policy, meta = load_tracker(policy_path)
-        self.assist = float(meta.get("assist", 0.0))
+        self.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
         self.shapes = list(shapes)
         self.heightfield = heightfield or Heightfield.flat()
         self.seed = seed

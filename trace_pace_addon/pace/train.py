@@ -319,9 +319,38 @@ def _save(policy, optimizer, state, config, run_dir: Path) -> None:
         "hours": round(state["seconds"] / 3600, 3), "train_config": json.dumps(asdict(config))})
 
 
+ASSIST_LEVELS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.75, 1.0)
+CALIBRATION_FALLS = 0.1  # falls per 10 s of simulated time the run-time assist level must stay under
+
+
+def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 32, steps: int = 300, seed: int = 12345) -> dict:
+    """The lowest assist level (not below the trained one) at which the policy falls less than
+    CALIBRATION_FALLS times per 10 s on fresh random paths and bodies; falls and force at each level tried."""
+    env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=2, seed=seed))
+    tried = {}
+    for level in [round(trained, 3)] + [a for a in ASSIST_LEVELS if a > trained + 1e-9]:
+        env.assist = level
+        obs, falls, force = env.reset(), 0, []
+        for _ in range(steps):
+            with torch.no_grad():
+                action = policy.act(torch.from_numpy(obs), deterministic=True).numpy()
+            obs, _, term, _, info = env.step(action)
+            falls += int(term.sum())
+            force.append(info["assist_force"].mean())
+        tried[level] = {"falls_per_10s": round(falls / (envs * steps) * 300, 3), "force_mean": round(float(np.mean(force)), 1)}
+        if tried[level]["falls_per_10s"] < CALIBRATION_FALLS:
+            return {"level": level, "tried": tried}
+    return {"level": 1.0, "tried": tried}
+
+
 def bundle(run_dir: Path, assets: Path) -> dict:
-    """Copy the run's exported policy into `assets` with its config, its log up to that policy, and a summary."""
+    """Copy the run's exported policy into `assets` with its config, its log up to that policy, and a summary.
+
+    The bundle's run-time assist is calibrated (`calibrate_assist`): the trained level is where the policy
+    still falls now and then, which a rollout would show as falling characters."""
     data = torch.load(run_dir / "policy.pt", map_location="cpu", weights_only=True)
+    policy = load_policy(run_dir / "policy.pt")[0]
+    calibration = calibrate_assist(policy, float(data["assist"]))
     assets.mkdir(parents=True, exist_ok=True)
     with (run_dir / "progress.csv").open() as f:
         rows = list(csv.reader(f))
@@ -329,13 +358,14 @@ def bundle(run_dir: Path, assets: Path) -> dict:
     with (assets / "train_log.csv").open("w", newline="") as f:
         csv.writer(f).writerows(kept)
     last = dict(zip(rows[0], kept[-1]))
-    summary = {"samples": data["samples"], "hours": data["hours"], "assist": round(data["assist"], 3),
+    summary = {"samples": data["samples"], "hours": data["hours"], "trained_assist": round(data["assist"], 3),
+               "run_assist": calibration["level"], "calibration": calibration["tried"],
                "epochs": int(last["epoch"]), "assist_force_mean_newtons": float(last["assist_force_mean"]),
                "falls_per_10s_last_epoch": float(last["falls_per_10s"])}
     (assets / "config.json").write_text(json.dumps(json.loads(data["train_config"]), indent=2) + "\n")
     (assets / "bundled.json").write_text(json.dumps(summary, indent=2) + "\n")
-    export_policy(*load_policy(run_dir / "policy.pt")[:1], assets / "tracker.pt",
-                  {k: v for k, v in data.items() if k not in ("model", "policy")})
+    export_policy(policy, assets / "tracker.pt", {**{k: v for k, v in data.items() if k not in ("model", "policy")},
+                                                  "run_assist": float(calibration["level"])})
     return summary
 
 

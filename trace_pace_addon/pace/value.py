@@ -116,7 +116,7 @@ def collect(policy_path, steps: int, envs: int, terrain_tiles: int, seed: int):
     from .follow import load_tracker
     policy, meta = load_tracker(policy_path)
     env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=4, terrain_tiles=terrain_tiles, seed=seed))
-    env.assist = float(meta.get("assist", 0.0))
+    env.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
     obs = env.reset()
     feats, rewards, ends = [], [], []
     for _ in range(steps):
