@@ -4,8 +4,8 @@ The CPU route of reference/PACER.md, step 2:
 - residual PD targets: the action is an offset (ACTION_SCALE rad per unit) added to the reference pose of
   the next frame, so a zero action already plays the reference;
 - reference-state initialisation (episodes start at a random frame with the reference's velocities) and
-  early termination (pelvis more than TERMINATE_DISTANCE from the reference, or a non-foot body touching
-  the ground);
+  early termination (pelvis more than TERMINATE_DISTANCE from the reference, a non-foot body touching
+  the ground, or the head COLLAPSE_DROP below the reference's);
 - a root assist: a PD wrench on the pelvis towards the reference root, scaled by `assist` in [0, 1],
   which the training curriculum lowers to zero; its size is penalised in the reward and reported.
 Observation (all in the heading frame of the humanoid's pelvis) and reward are documented at
@@ -27,6 +27,9 @@ from .world import World, build_world
 
 ACTION_SCALE = 0.3
 TERMINATE_DISTANCE = 0.5  # m, pelvis from the reference pelvis
+COLLAPSE_DROP = 0.4  # m: a head this far below the reference head has collapsed (the assist can hold a
+#                      folded body up by the pelvis, with no non-foot body on the ground)
+HEAD = JOINT_NAMES.index("head")
 MAX_EPISODE = 300  # control steps (10 s)
 KEY_BODIES = tuple(JOINT_NAMES.index(n) for n in ("head", "left_wrist", "right_wrist", "left_ankle", "right_ankle"))
 ASSIST_KP, ASSIST_KD = 400.0, 40.0  # per kg: m/s^2 per metre, per m/s
@@ -158,6 +161,11 @@ class Tracker:
         self.last_assist_force = force_sum / SUBSTEPS
         self.frame = f
 
+    def collapsed(self) -> np.ndarray:
+        """(N,) the head is more than COLLAPSE_DROP below the reference head."""
+        head = self.world.data.xpos[self.world.bodies[:, HEAD], 2]
+        return self.bank.bodies[self.clip, self.frame, HEAD, 2] - head > COLLAPSE_DROP
+
     def off_reference(self) -> np.ndarray:
         """(N,) pelvis further than TERMINATE_DISTANCE from the reference pelvis."""
         pos = self._state()[0]
@@ -207,7 +215,7 @@ class TrackingEnv(Tracker):
     def step(self, actions: np.ndarray):
         self.advance(actions)
         self.age += 1
-        fell = self.world.contacts().fallen
+        fell = self.world.contacts().fallen | self.collapsed()
         reward, far = self._reward(fell)
         terminated = fell | far
         truncated = ~terminated & ((self.frame >= self.bank.frames - 1) | (self.age >= MAX_EPISODE))

@@ -13,7 +13,8 @@ Two ways in, one simulation (`PhysicsSim`):
   A new plan's reference starts where the bodies stand and is blended in from the previous reference over
   BLEND seconds, so the PD targets never jump at a replan.
 
-Nothing is hidden: a humanoid that falls (a non-foot body on the ground) gets a `fell` event with time
+Nothing is hidden: a humanoid that falls (a non-foot body on the ground, or its head 0.4 m below the
+reference's, which catches a body the assist holds up by the pelvis) gets a `fell` event with time
 and place and is simulated on as it lies; one whose pelvis is more than 0.5 m off its reference (blocked,
 pushed, stumbling) gets a `lost` event (PACER counts both as failures); contacts with obstacles and other
 humanoids are events too. Output has the kinematic stage's motion keys, so bake and USD work unchanged.
@@ -144,13 +145,14 @@ class PhysicsSim:
         contacts = self.world.contacts()
         self._last_contacts = contacts
         off = tr.off_reference()
+        down = contacts.fallen | tr.collapsed()
         t = round(self.time, 4)
-        for flags, was, kind in ((contacts.fallen, self.fell, "fell"), (off, self.lost, "lost"),
+        for flags, was, kind in ((down, self.fell, "fell"), (off, self.lost, "lost"),
                                  (contacts.obstacle, self._touching_obstacle, "hit_obstacle"),
                                  (contacts.agent, self._touching_agent, "hit_agent")):
             for k in np.flatnonzero(flags & ~was):
                 self.events.append({"agent": int(k), "kind": kind, "time": t, "position": pelvis[k].round(3).tolist()})
-        self.fell |= contacts.fallen
+        self.fell |= down
         self.lost |= off
         self._touching_obstacle, self._touching_agent = contacts.obstacle, contacts.agent
         self.force_sum += tr.last_assist_force
