@@ -26,3 +26,14 @@ def test_demo_writes_scene_result_plots_and_usd(tmp_path, capsys):
     stage = Usd.Stage.Open(str(tmp_path / "crowd.usdc"))
     skeletons = [p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]
     assert len(skeletons) == len(scene.agents)
+
+    # The full system: TRACE replanning every 2 s from PACER-style humanoids simulated in MuJoCo.
+    assert scene.terrain is not None  # the demo walks up a ramp
+    physics = CrowdResult.load(tmp_path / "result_physics.npz")
+    assert physics.planner == "trace" and physics.motion["root_positions"].shape == result.motion["root_positions"].shape
+    assert physics.extras["physics_fell"].shape == (len(scene.agents),)
+    assert "physics: " in printed and "closed loop" in printed
+    assert len(physics.plans.start_times) == 6  # plans at 0, 2, ..., 10 s
+    assert (tmp_path / "preview_physics.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    stage = Usd.Stage.Open(str(tmp_path / "crowd_physics.usdc"))
+    assert len([p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]) == len(scene.agents)

@@ -76,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner", choices=("orca", "trace"), default="trace",
                    help="planner for the animated crowd (default: TRACE with the bundled weights); the other "
                         "one is planned too, for comparison")
+    p.add_argument("--no-physics", action="store_true",
+                   help="skip the closed loop with physics-simulated humanoids (result_physics.npz, "
+                        "crowd_physics.usdc, preview_physics.png)")
 
     for name, helptext in (("data", "generate datasets and training-sample caches"),
                            ("train", "train a model (train trace --config FILE)"),
@@ -153,9 +156,31 @@ def _cmd_demo(args) -> int:
         plot_scene(scene, compared, out / f"plan_{other}.png")
         written.append(f"plan_{other}.png")
         print(f"{other}: {_plan_summary(scene, compared)}")
+    if not args.no_physics:
+        written += _demo_physics(scene, args.planner, out)
     for name in written:
         print(f"wrote {out / name}")
     return 0
+
+
+def _demo_physics(scene, planner: str, out: Path) -> list[str]:
+    """The full system on the demo scene: the planner replans every 2 s from the simulated humanoids."""
+    import time
+
+    from .pace.follow import physics_summary
+    from .pipeline import run_pipeline, write_usd
+    from .plot import plot_motion_preview
+    start = time.perf_counter()
+    result = run_pipeline(scene, planner, "physics", _progress())
+    simulated = time.perf_counter()
+    result.save(out / "result_physics.npz")
+    write_usd(result, out / "crowd_physics.usdc")
+    written = time.perf_counter()
+    plot_motion_preview(scene, result, out / "preview_physics.png")
+    print(f"{planner} + physics (closed loop): {_plan_summary(scene, result)}")
+    print("\n".join(physics_summary(result.extras, result.agent_ids)))
+    print(f"closed loop {simulated - start:.1f} s, writing {written - simulated:.1f} s")
+    return ["result_physics.npz", "crowd_physics.usdc", "preview_physics.png"]
 
 
 def _delegate(command: str, rest: list[str]) -> int:

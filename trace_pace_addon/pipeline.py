@@ -131,7 +131,8 @@ def write_usd(result: CrowdResult, path: str | Path, instanced: bool = False,
 
 
 def default_scene() -> CrowdScene:
-    """The built-in demo: two streams crossing a plaza between obstacles, one social group, timed goals."""
+    """The built-in demo: two streams crossing a plaza between obstacles on a gentle ramp, one social group,
+    timed goals."""
     rng = np.random.default_rng(7)
     agents = []
     for i in range(6):  # walking east
@@ -151,8 +152,12 @@ def default_scene() -> CrowdScene:
         {"polygon": [[3.0, -6.5], [5.0, -6.5], [4.0, -4.8]], "height": 2.5},  # kiosk
         {"polygon": [[4.5, 3.5], [6.5, 3.5], [6.5, 5.0], [4.5, 5.0]], "height": 0.8},  # bench
     ]
+    # A gentle ramp (6 %) up the east side of the plaza, 1 m cells over the whole scene.
+    xs = np.arange(-12.0, 13.0)
+    ramp = [[float(0.06 * max(0.0, min(x, 10.0))) for x in xs] for _ in xs]
     return CrowdScene.from_dict({
         "version": 1, "duration": 12.0, "fps": 30, "seed": 0, "agents": agents,
+        "terrain": {"heights": ramp, "origin": [-12.0, -12.0], "cell": 1.0},
         "groups": [["east_2", "east_3"]], "obstacles": obstacles,
         "guidance": {"social_distance": 0.2},
     })
