@@ -33,7 +33,7 @@ def test_demo_writes_scene_result_plots_and_usd(tmp_path, capsys):
     assert physics.planner == "trace" and physics.motion["root_positions"].shape == result.motion["root_positions"].shape
     assert physics.extras["physics_fell"].shape == (len(scene.agents),)
     assert "physics: " in printed and "closed loop" in printed
-    assert len(physics.plans.start_times) == 6  # plans at 0, 2, ..., 10 s
+    np.testing.assert_allclose(physics.plans.start_times, [0, 2, 4, 6, 8])  # the plan at 8 s reaches the end
     assert (tmp_path / "preview_physics.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     stage = Usd.Stage.Open(str(tmp_path / "crowd_physics.usdc"))
     assert len([p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]) == len(scene.agents)
