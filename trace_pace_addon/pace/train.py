@@ -366,7 +366,33 @@ def bundle(run_dir: Path, assets: Path) -> dict:
     (assets / "bundled.json").write_text(json.dumps(summary, indent=2) + "\n")
     export_policy(policy, assets / "tracker.pt", {**{k: v for k, v in data.items() if k not in ("model", "policy")},
                                                   "run_assist": float(calibration["level"])})
+    plot_progress(assets / "train_log.csv", assets / "training_curves.png")
     return summary
+
+
+def plot_progress(log_csv: Path, out_png: Path) -> Path:
+    """Reward, falls per 10 s, assist level and assist force against samples, from a progress.csv."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with Path(log_csv).open() as f:
+        rows = list(csv.DictReader(f))
+    samples = np.array([float(r["samples"]) for r in rows]) / 1e6
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.2), dpi=100)
+    for ax, key, label in zip(axes, ("reward", "falls_per_10s", "assist", "assist_force_mean"),
+                              ("reward per step", "falls per 10 s", "assist level", "assist force (N)")):
+        values = np.array([float(r[key]) for r in rows])
+        ax.plot(samples, values, lw=0.6, alpha=0.4)
+        k = max(1, len(values) // 50)
+        ax.plot(samples[k - 1:], np.convolve(values, np.ones(k) / k, mode="valid"), lw=1.5)
+        ax.set_xlabel("samples (M)")
+        ax.set_title(label)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out_png)
+    plt.close(fig)
+    return out_png
 
 
 def main(argv=None) -> int:
