@@ -204,7 +204,7 @@ def load_policy(path) -> tuple[ActorCritic, dict]:
     return policy, data
 
 
-def train(config: TrainConfig, run_dir: Path, hours: float | None = None) -> None:
+def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: Path | None = None) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
@@ -221,6 +221,12 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None) -> Non
         state["restarts"] += 1
         print(f"resumed from {checkpoint}: epoch {state['epoch']}, {state['samples']:,} samples, "
               f"assist {state['assist']:.3f}", flush=True)
+    elif init is not None:  # a fresh machine: go on from the bundled policy (its optimiser state is not kept)
+        policy.load_state_dict(load_policy(init)[0].state_dict())
+        saved = torch.load(init, map_location="cpu", weights_only=True)
+        state.update(samples=int(saved["samples"]), seconds=float(saved["hours"]) * 3600, assist=float(saved["assist"]),
+                     fall_rate=config.assist_lower_below)
+        print(f"initialised from {init}: {state['samples']:,} samples, assist {state['assist']:.3f}", flush=True)
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
     pool = WorkerPool(config, seed=config.seed + 7919 * state["restarts"])
     pool.set_assist(state["assist"])
@@ -401,13 +407,15 @@ def main(argv=None) -> int:
     p.add_argument("--run", required=True, help="run folder: checkpoint, progress.csv, policy.pt (resumed)")
     p.add_argument("--hours", type=float, default=None, help="stop after this many hours of wall time")
     p.add_argument("--bundle", metavar="ASSETS", help="instead of training, copy the run's policy to ASSETS")
+    p.add_argument("--init", help="with no checkpoint in --run, start from this policy file (e.g. the bundled "
+                                  "assets/pace/tracker.pt) and its sample count and assist level")
     args = p.parse_args(argv)
     if args.bundle:
         print(json.dumps(bundle(Path(args.run), Path(args.bundle))))
         return 0
     if not args.config:
         p.error("--config is required for training")
-    train(TrainConfig.load(args.config), Path(args.run), args.hours)
+    train(TrainConfig.load(args.config), Path(args.run), args.hours, Path(args.init) if args.init else None)
     return 0
 
 
