@@ -99,6 +99,19 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
     motion = motion or "none"
     if motion not in MOTIONS:
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
+    options = dict(planner_options or {})
+    if options.pop("value_guidance", False):
+        if motion != "physics" or planner != "trace":
+            raise PipelineError("value guidance: needs --planner trace and --motion physics (it is the physics "
+                                "tracker's value of TRACE's plans)")
+        from .pace.value import DEFAULT_VALUE, ValueGuidance
+        from .terrain import Heightfield
+        if not DEFAULT_VALUE.is_file():
+            raise PipelineError(f"value guidance: {DEFAULT_VALUE} not found (make it with `python -m "
+                                "trace_pace_addon train pace-value --out assets/pace/value.pt`)")
+        options["value_fn"] = ValueGuidance(DEFAULT_VALUE, Heightfield.from_terrain(scene.terrain)
+                                            if scene.terrain is not None else None)
+    planner_options = options or None
     if motion == "physics":
         from .loop import run
         from .pace.follow import PhysicsFollower

@@ -27,6 +27,7 @@ from ..terrain import Heightfield
 from .env import EnvConfig, TrackingEnv, heading_of_root
 from .policy import mlp
 
+DEFAULT_VALUE = Path(__file__).resolve().parents[2] / "assets" / "pace" / "value.pt"
 POINTS = 10
 SPACING = 0.5  # seconds between plan points (PACER's trajectory observation)
 FEATURES = 3 * POINTS
