@@ -1,9 +1,16 @@
-"""Turn a CrowdResult file into scene changes: plan curves always, baked rigs when it has motion."""
+"""Turn a CrowdResult file into scene changes: plan curves always, baked rigs when it has motion.
+
+The file goes into the .blend's results folder (result_store) under a new id; the scene keeps the ids of
+the result its plan curves show (`plan_uid`) and of the one its rigs were baked from (`result_uid`), and
+whether the bake still follows the plan (`bake_state`).
+"""
+from pathlib import Path
+
 import bpy
 import numpy as np
 
 from ..trace_pace_addon.result import CrowdResult
-from . import bake, crowd_objects, physics_outcome
+from . import bake, crowd_objects, physics_outcome, result_store, scene_export
 
 
 def _ground_heights(terrain, xy: np.ndarray, depsgraph) -> np.ndarray:
@@ -50,21 +57,59 @@ def bake_arrays(result: CrowdResult) -> dict:
     """What `bake.bake_crowd` needs, from a result the worker prepared with --bodies."""
     m, x = result.motion, result.extras
     data = {"agent_ids": result.agent_ids, "fps": m["fps"], "root_positions": m["root_positions"],
-            "joint_quaternions": m["joint_quaternions"], "rest_joints": x["bake_rest_joints"]}
+            "joint_quaternions": m["joint_quaternions"], "rest_joints": x["bake_rest_joints"],
+            "body_shapes": m["body_shapes"]}
     if "bake_body_vertices" in x:
         data.update(body_vertices=x["bake_body_vertices"], body_faces=x["bake_body_faces"],
                     body_joint_indices=x["bake_body_joint_indices"], body_joint_weights=x["bake_body_joint_weights"])
     return data
 
 
-def apply_result(context, path: str) -> CrowdResult:
-    """Load and show/bake a result. Raises (before touching the scene) if the file is not usable."""
+def has_bake(scene) -> bool:
+    return any(ob.trace_pace.role == 'BAKED' for ob in scene.objects)
+
+
+def forget_bake(scene) -> None:
+    """The scene has no baked crowd any more (Clear, or Plan with 'remove the baked crowd')."""
+    settings = scene.trace_pace
+    settings.result_uid = settings.bake_fingerprint = ""
+    settings.bake_state = 'NONE'
+    physics_outcome.clear(scene)
+
+
+def apply_result(context, path: str, move: bool = False, stale_bake: str = 'KEEP') -> CrowdResult:
+    """Load and show/bake a result; it is kept with the .blend (moved there when `move`, else copied).
+    Raises (before touching the scene) if the file is not usable.
+
+    A result without motion (a Plan) leaves the baked crowd behind its plan: `stale_bake` 'KEEP' marks it
+    out of date, 'REMOVE' deletes it.
+    """
     result = CrowdResult.load(path)
     if result.has_motion and "bake_rest_joints" not in result.extras:
         raise ValueError(f"{path}: has no bake data (the engine adds it with --bodies)")
+    scene = context.scene
+    settings = scene.trace_pace
+    if move:
+        uid = result_store.store(Path(path))
+    else:
+        copy = result_store.folder_for() / "incoming.npz"
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        import shutil
+        shutil.copy2(path, copy)
+        uid = result_store.store(copy)
     draw_plans(context, result)
+    settings.plan_uid = uid
+    settings.plan_signature = ""  # the engine operators set it for plans they can reuse
     if result.has_motion:  # a new baked crowd: its physics outcome, or none (forgets the previous one)
         bake.bake_crowd(context, bake_arrays(result))
-        physics_outcome.apply(context.scene, result)
-    context.scene.trace_pace.result_path = str(path)
+        physics_outcome.apply(scene, result)
+        settings.result_uid = uid
+        settings.bake_state = 'CURRENT'
+        settings.bake_fingerprint = scene_export.fingerprint(scene)
+    elif has_bake(scene):
+        if stale_bake == 'REMOVE':
+            crowd_objects.remove_role('BAKED')
+            forget_bake(scene)
+        else:
+            settings.bake_state = 'STALE'
     return result

@@ -7,31 +7,15 @@ is made once and copied per agent with that agent's vertex positions.
 import bpy
 import numpy as np
 
+from ..trace_pace_addon.frames import resample
 from ..trace_pace_addon.motion.skeleton import JOINT_NAMES, Y_UP_TO_Z_UP, quat_conj, quat_mul
-from . import action_shim, crowd_objects, smpl_rig
+from . import action_shim, crowd_objects, scene_export, smpl_rig
 
 _LINEAR = bpy.types.Keyframe.bl_rna.properties["interpolation"].enum_items["LINEAR"].value
 
 
 def scene_fps(scene) -> float:
     return scene.render.fps / scene.render.fps_base
-
-
-def resample(root: np.ndarray, quats: np.ndarray, src_fps: float, dst_fps: float):
-    """Root positions (N, F, 3) and joint quaternions (N, F, J, 4) resampled to dst_fps (lerp / nlerp)."""
-    frames = root.shape[1]
-    if abs(src_fps - dst_fps) < 1e-9:
-        return root, quats
-    duration = (frames - 1) / src_fps
-    t = np.arange(int(np.floor(duration * dst_fps + 1e-9)) + 1) * (src_fps / dst_fps)
-    i0 = np.minimum(np.floor(t).astype(int), frames - 1)
-    i1 = np.minimum(i0 + 1, frames - 1)
-    w = (t - i0)[None, :, None]
-    root = root[:, i0] * (1 - w) + root[:, i1] * w
-    a, b = quats[:, i0], quats[:, i1]
-    b = np.where(np.sum(a * b, axis=-1, keepdims=True) < 0, -b, b)
-    q = a * (1 - w[..., None]) + b * w[..., None]
-    return root, q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def bone_channels(root: np.ndarray, quats: np.ndarray, rest_joints: np.ndarray) -> np.ndarray:
@@ -99,10 +83,14 @@ def bake_crowd(context, data: dict) -> list:
                            np.asarray(data["joint_quaternions"], dtype=np.float64),
                            float(data["fps"]), scene_fps(scene))
     rigs = []
-    for agent_id in ids:
+    shapes = data.get("body_shapes")
+    for i, agent_id in enumerate(ids):
         rig = bpy.data.objects.new(f"{agent_id} rig", bpy.data.armatures.new(f"{agent_id} rig"))
         rig.trace_pace.role = 'BAKED'
         rig.trace_pace.source = agent_id
+        if shapes is not None:  # the export writes this agent's body from it
+            rig[scene_export.BODY_SHAPE] = [float(v) for v in shapes[i]]
+        crowd_objects.tag_owned(rig.data)
         coll.objects.link(rig)
         rigs.append(rig)
     smpl_rig.build_armatures(context, rigs, rest)
@@ -121,6 +109,7 @@ def bake_crowd(context, data: dict) -> list:
             body.trace_pace.source = rig.trace_pace.source
             body.parent = rig
             body.modifiers.new("Armature", 'ARMATURE').object = rig
+            crowd_objects.tag_owned(me)
             coll.objects.link(body)
         bpy.data.batch_remove([template, template_mesh])
 
@@ -128,5 +117,6 @@ def bake_crowd(context, data: dict) -> list:
     frame_start = scene.frame_start
     for i, rig in enumerate(rigs):
         _key_channels(rig, channels[i], frame_start, f"{rig.trace_pace.source} motion")
+        crowd_objects.tag_owned(rig.animation_data.action)
     scene.frame_end = frame_start + channels.shape[2] - 1
     return rigs

@@ -1,6 +1,8 @@
 """Collections and objects the add-on owns; re-running replaces them instead of piling up copies."""
 import bpy
+from bpy.app.handlers import persistent
 
+OWNED = "trace_pace_owned"  # custom property on the armatures, meshes and actions a bake makes
 CROWD_COLLECTION = "Crowd"
 PLANS_COLLECTION = "Crowd Plans"
 WAYPOINTS_COLLECTION = "Crowd Waypoints"
@@ -36,6 +38,63 @@ def remove_role(role: str) -> int:
             doomed.add(ad.action)
     bpy.data.batch_remove(list(obs) + list(doomed))
     return len(obs)
+
+
+def tag_owned(*ids) -> None:
+    for data in ids:
+        data[OWNED] = True
+
+
+def _rig_gone(ob) -> bool:
+    """A baked body whose rig was deleted (its parent and armature modifier target are cleared with it)."""
+    if ob.type != 'MESH' or ob.trace_pace.role != 'BAKED' or ob.parent is not None:
+        return False
+    mods = [m for m in ob.modifiers if m.type == 'ARMATURE']
+    return bool(mods) and all(m.object is None for m in mods)
+
+
+def remove_orphans() -> int:
+    """Clean up after the artist deleted rigs or agents: a rig's body, and the armatures, meshes and actions
+    the bake made that nothing uses any more; an agent's waypoints. Returns how many objects went."""
+    obs = [ob for ob in bpy.data.objects if _rig_gone(ob)
+           or (ob.trace_pace.role == 'WAYPOINT' and ob.trace_pace.agent is None)]
+    if obs:
+        bpy.data.batch_remove(obs)
+    data = [d for coll in (bpy.data.armatures, bpy.data.meshes, bpy.data.actions) for d in coll
+            if d.users == 0 and d.get(OWNED)]
+    if data:
+        bpy.data.batch_remove(data)
+    return len(obs)
+
+
+_counts = [-1]
+
+
+@persistent
+def _after_update(scene, depsgraph=None):
+    """depsgraph_update_post: when objects went away, remove what they leave behind."""
+    count = len(bpy.data.objects)
+    if count < _counts[0]:
+        remove_orphans()
+        count = len(bpy.data.objects)
+    _counts[0] = count
+
+
+@persistent
+def _after_load(*_):
+    _counts[0] = -1
+
+
+def register():
+    bpy.app.handlers.depsgraph_update_post.append(_after_update)
+    bpy.app.handlers.load_post.append(_after_load)
+
+
+def unregister():
+    for handlers, fn in ((bpy.app.handlers.depsgraph_update_post, _after_update),
+                         (bpy.app.handlers.load_post, _after_load)):
+        if fn in handlers:
+            handlers.remove(fn)
 
 
 def agents(scene: bpy.types.Scene) -> list:

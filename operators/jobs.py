@@ -4,15 +4,17 @@ With a UI they are modal (progress in the status bar, ESC cancels) and Blender s
 background mode (`blender --background`, bpy as a module) timers never fire, so they run synchronously.
 Nothing in the scene changes until a result has arrived; a failed or cancelled run changes nothing.
 """
+import hashlib
 import json
 import shutil
 import tempfile
 from pathlib import Path
 
 import bpy
+from bpy.props import EnumProperty
 
 from ..panels import preferences
-from . import apply_result, scene_from_blender, worker_client
+from . import apply_result, result_store, scene_from_blender, worker_client
 from .scene_from_blender import BlenderSceneError
 from .worker_client import ADDON_DIR, WorkerError
 
@@ -56,10 +58,14 @@ def engine_python(context) -> str:
     return worker_client.resolve_interpreter(prefs.python_path if prefs is not None else "")
 
 
-def results_folder() -> Path:
-    folder = Path(tempfile.gettempdir()) / "trace_pace_results"
-    folder.mkdir(parents=True, exist_ok=True)
-    return folder
+def plan_signature(data: dict, folder: Path, planner_args: list) -> str:
+    """What a plan depends on: the scene as the engine gets it (terrain file included) and the planner's
+    settings. Animate reuses the current plan while this is unchanged."""
+    h = hashlib.sha1(json.dumps(data, sort_keys=True).encode())
+    if data.get("terrain"):
+        h.update((folder / data["terrain"]["mesh"]).read_bytes())
+    h.update(repr([str(a) for a in planner_args]).encode())
+    return h.hexdigest()
 
 
 class _EngineJob:
@@ -68,14 +74,22 @@ class _EngineJob:
     def __init__(self, context, with_motion: bool):
         settings = context.scene.trace_pace
         self.folder = Path(tempfile.mkdtemp(prefix="trace_pace_job_"))
+        self.reused_plan = False
         try:
             data, self.names = scene_from_blender.read_scene(context, self.folder)
-            args = ["--scene", self.folder / "scene.json", "--out", self.folder / "result.npz",
-                    "--planner", settings.planner]
+            planner = ["--planner", settings.planner]
             if settings.planner == 'trace':
-                args += ["--weights", trace_weights(context), "--samples", settings.samples,
-                         "--steps", settings.steps, "--cfg-weight", settings.cfg_weight,
-                         "--guidance-mode", settings.guidance_mode, "--selection", settings.selection]
+                planner += ["--weights", trace_weights(context), "--samples", settings.samples,
+                            "--steps", settings.steps, "--cfg-weight", settings.cfg_weight,
+                            "--guidance-mode", settings.guidance_mode, "--selection", settings.selection]
+            self.signature = plan_signature(data, self.folder, planner)
+            args = ["--scene", self.folder / "scene.json", "--out", self.folder / "result.npz"] + planner
+            # The plan reused only where motion follows it as it is (physics replans from the bodies).
+            self.reusable = not with_motion or settings.motion == 'kinematic'
+            plan = result_store.path_of(settings.plan_uid)
+            if with_motion and self.reusable and plan is not None and settings.plan_signature == self.signature:
+                args += ["--plan-from", plan]
+                self.reused_plan = True
             if with_motion:
                 if not MOTION_DATABASE.is_file():  # physics follows a kinematic reference too
                     raise WorkerError(f"Motion database missing: {MOTION_DATABASE} (needed by {settings.motion} motion)")
@@ -91,12 +105,6 @@ class _EngineJob:
 
     def error_message(self) -> str:
         return scene_from_blender.name_the_object(self.worker.error, self.names)
-
-    def keep_result(self, scene_name: str) -> Path:
-        """Move the result out of the job folder (the export operator uses it later)."""
-        dest = results_folder() / f"{bpy.path.clean_name(scene_name)}_{self.folder.name}.npz"
-        shutil.move(str(self.folder / "result.npz"), dest)
-        return dest
 
     def discard(self):
         shutil.rmtree(self.folder, ignore_errors=True)
@@ -130,14 +138,22 @@ class _EngineOperator:
             if job.worker.error is not None:
                 self.report({'ERROR'}, job.error_message())
                 return {'CANCELLED'}
-            path = job.keep_result(context.scene.name)
+            settings = context.scene.trace_pace
             try:
-                result = apply_result.apply_result(context, str(path))
+                result = apply_result.apply_result(context, str(job.folder / "result.npz"), move=True,
+                                                   stale_bake=getattr(self, "baked_crowd", 'KEEP'))
             except (ValueError, OSError) as e:
                 self.report({'ERROR'}, f"Could not apply the result: {e}")
                 return {'CANCELLED'}
-            status = context.scene.trace_pace.physics_status
-            self.report({'INFO'}, f"{self.VERB}: {result.num_agents} agents" + (f"; {status}" if status else ""))
+            if job.reusable:
+                settings.plan_signature = job.signature
+            status = settings.physics_status
+            text = f"{self.VERB}: {result.num_agents} agents"
+            if job.reused_plan:
+                text += " (the current plan, not planned again)"
+            if settings.bake_state == 'STALE':
+                text += "; the baked crowd is out of date (press Animate to follow the new plan)"
+            self.report({'INFO'}, text + (f"; {status}" if status else ""))
             return {'FINISHED'}
         finally:
             job.discard()
@@ -199,20 +215,26 @@ class _EngineOperator:
         context.window_manager.trace_pace_job.running = False
 
 
+# No 'REGISTER': Repeat Last / Adjust Last Operation would run the engine through `execute`, synchronously,
+# freezing the interface; one undo step per run still comes from 'UNDO'.
 class CROWD_OT_plan(_EngineOperator, bpy.types.Operator):
-    """Plan every agent's path and show the plans as curves (nothing is baked)"""
+    """Plan every agent's path and show the plans as curves (nothing is baked; a baked crowd is marked out of date)"""
     bl_idname = "crowd.plan"
     bl_label = "Plan"
-    bl_options = {'REGISTER', 'UNDO'}
+    bl_options = {'UNDO'}
+    baked_crowd: EnumProperty(name="Baked Crowd", description="What happens to a baked crowd the new plan replaces",
+                              items=(('KEEP', "Keep, Marked Out of Date", "Keep the rigs; export refuses them until "
+                                                                          "Animate follows the new plan"),
+                                     ('REMOVE', "Remove", "Delete the baked rigs")), default='KEEP')
     WITH_MOTION = False
     VERB = "Plan"
 
 
 class CROWD_OT_animate(_EngineOperator, bpy.types.Operator):
-    """Plan, generate full-body motion and bake it onto SMPL-rigged armatures in the Crowd collection"""
+    """Give every agent full-body motion along the current plan (planning first if the scene changed) and bake it onto SMPL-rigged armatures in the Crowd collection"""
     bl_idname = "crowd.animate"
     bl_label = "Animate"
-    bl_options = {'REGISTER', 'UNDO'}
+    bl_options = {'UNDO'}
     WITH_MOTION = True
     VERB = "Animate"
 

@@ -8,6 +8,9 @@ PLANNERS = (("orca", "ORCA", "Rule-based collision avoidance (RVO2); fast, no we
 MOTIONS = (("kinematic", "Kinematic", "Mocap-driven full-body locomotion following each plan"),
            ("physics", "Physics", "Simulated humanoids (MuJoCo, PACER) follow each plan: they can stumble, fall "
                                   "and touch obstacles and each other; needs the tracker policy"))
+BAKE_STATES = (("NONE", "None", "Nothing baked"),
+               ("CURRENT", "Current", "The baked crowd follows the current plan"),
+               ("STALE", "Out of Date", "Plan ran after Animate: the baked rigs follow an older plan"))
 GENDERS = (("neutral", "Neutral", ""), ("female", "Female", ""), ("male", "Male", ""))
 ROLES = (("NONE", "None", ""), ("AGENT", "Agent", "A pedestrian's start (position and heading)"),
          ("WAYPOINT", "Waypoint", "A goal of one agent, in order"),
@@ -112,8 +115,14 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
     scatter_count: IntProperty(name="Count", default=10, min=1, max=2000)
     agent_index: IntProperty(name="Active Agent", update=_selects('AGENT', "agent_index"))
     waypoint_index: IntProperty(name="Active Waypoint", update=_selects('WAYPOINT', "waypoint_index"))
-    result_path: StringProperty(name="Last Result", subtype='FILE_PATH',
-                                description="The CrowdResult baked into this scene")
+    # Results live beside the .blend under these ids (result_store); nothing else points at files.
+    result_uid: StringProperty(name="Baked Result", description="Id of the engine result baked into this scene")
+    plan_uid: StringProperty(name="Current Plan", description="Id of the engine result the plan curves show")
+    plan_signature: StringProperty(description="What the current plan was made from (scene and planner "
+                                               "settings); Animate reuses the plan while it matches")
+    bake_state: EnumProperty(name="Baked Crowd", items=BAKE_STATES, default='NONE')
+    bake_fingerprint: StringProperty(description="The baked rigs, actions and frame range as baked: while "
+                                                 "they match, export takes the engine's fast path")
     physics_status: StringProperty(name="Physics Outcome",
                                    description="The last physics Animate's summary (empty for other results)")
 

@@ -129,8 +129,12 @@ def read_scene(context, folder: Path) -> tuple[dict, dict]:
             hull = convex_hull_2d(verts[:, :2]) if len(verts) else verts
             if len(hull) < 3:
                 raise BlenderSceneError(f"Obstacle '{ob.name}' has no footprint (flat or empty mesh seen from above)")
+            height = float(np.ptp(verts[:, 2]))
+            if height < 0.01:  # was silently made 1 cm tall: a floor or a decal, not something to walk around
+                raise BlenderSceneError(f"Obstacle '{ob.name}' is flat (no height): give it height, or take it "
+                                        "out of the Obstacles collection (a ground belongs in Terrain)")
             names[f"obstacles[{len(obstacles)}]"] = ob.name
-            obstacles.append({"polygon": hull.tolist(), "height": max(float(np.ptp(verts[:, 2])), 0.01)})
+            obstacles.append({"polygon": hull.tolist(), "height": height})
 
     walkable = []
     if settings.walkable is not None:

@@ -30,7 +30,14 @@ class CROWD_PT_main(_CrowdPanel, bpy.types.Panel):
             else:
                 layout.label(text=f"{state.progress:.0%} {state.message}")
             layout.label(text="Esc cancels", icon='INFO')
-        elif settings.physics_status:
+        elif settings.bake_state == 'STALE':
+            box = layout.box()  # the artist's choice: follow the new plan, or drop the old rigs
+            box.label(text="Baked crowd is out of date", icon='ERROR')
+            box.label(text="Plan ran after Animate: export refuses it", icon='BLANK1')
+            row = box.row(align=True)
+            row.operator("crowd.animate", text="Animate Again", icon='FILE_REFRESH')
+            row.operator("crowd.clear", text="Remove Bake", icon='TRASH').what = 'BAKED'
+        if not state.running and settings.physics_status:
             box = layout.box()  # the engine's summary, one clause per line so the sidebar does not clip it
             for i, part in enumerate(settings.physics_status.split("; ")):
                 box.label(text=part[:1].upper() + part[1:], icon='PHYSICS' if i == 0 else 'BLANK1')

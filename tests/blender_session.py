@@ -53,6 +53,12 @@ def agent(x, y, heading=0.0, goal=None):
     return ob
 
 
+def stored(uid_prop="result_uid"):
+    """The file of the scene's baked result (or, with "plan_uid", of its current plan); None when missing."""
+    from bl_ext.user_default.trace_pace.operators import result_store
+    return result_store.path_of(getattr(bpy.context.scene.trace_pace, uid_prop))
+
+
 def snapshot():
     """Names of all objects, meshes, armatures, actions and curves: to check that nothing changed."""
     return {{k: sorted(x.name for x in getattr(bpy.data, k))

@@ -107,7 +107,7 @@ def job_folders():
 
 def scene_state():
     snap = snapshot()
-    snap["result_path"] = settings.result_path
+    snap["results"] = (settings.result_uid, settings.plan_uid, settings.bake_state)
     snap["frames"] = (scene.frame_start, scene.frame_end)
     snap["locations"] = sorted((o.name, tuple(round(v, 6) for v in o.location)) for o in bpy.data.objects)
     return snap
@@ -204,7 +204,7 @@ assert plans == sorted(f"{o.name} plan" for o in agents), plans
 spline = bpy.data.objects[f"{a.name} plan"].data.splines[0]
 assert abs(spline.points[0].co.x + 3.0) < 0.05 and spline.points[len(spline.points) - 1].co.x > 1.0
 assert "Crowd" not in bpy.data.collections
-assert Path(settings.result_path).is_file() and Path(settings.result_path).parent == TMP / "trace_pace_results"
+assert stored("plan_uid").is_file() and stored("plan_uid").parent.parent == TMP  # this session's, until saved
 
 # Plan with TRACE (bundled weights; few samples and steps, one horizon, so it is quick), every panel option passed.
 settings.planner, settings.samples, settings.steps, settings.duration = 'trace', 2, 2, 4.0
@@ -215,7 +215,7 @@ result, seen, passed = run_to_end(jobs.CROWD_OT_plan, op, ctx)
 assert result == {'FINISHED'}, op.reports
 assert op.reports == [({'INFO'}, f"Plan: {N} agents")], op.reports
 from bl_ext.user_default.trace_pace.trace_pace_addon.result import CrowdResult
-assert CrowdResult.load(settings.result_path).planner == "trace"
+assert CrowdResult.load(stored("plan_uid")).planner == "trace"
 settings.planner, settings.duration = 'orca', 30.0
 
 # Animate.

@@ -106,7 +106,7 @@ assert snapshot() == before and settings.physics_status == ""
 
 # Animate with physics, synchronously (background mode).
 assert bpy.ops.crowd.animate() == {'FINISHED'}
-res = CrowdResult.load(settings.result_path)
+res = CrowdResult.load(stored())
 x = res.extras
 assert x["physics_fell"].shape == (3,) and x["physics_assist_force_mean"].shape == (3,), sorted(x)
 from bl_ext.user_default.trace_pace.trace_pace_addon.pace.follow import EVENT_KINDS
@@ -184,7 +184,7 @@ assert all(bpy.data.objects[ob].trace_pace.physics.valid for ob in res.agent_ids
 # A kinematic Animate replaces the outcome: none shown any more.
 settings.motion = 'kinematic'
 assert bpy.ops.crowd.animate() == {'FINISHED'}
-assert "physics_fell" not in CrowdResult.load(settings.result_path).extras
+assert "physics_fell" not in CrowdResult.load(stored()).extras
 assert settings.physics_status == ""
 assert not any(o.trace_pace.physics.valid for o in bpy.data.objects)
 assert not any("Physics" in t for t in labels(draw(sidebar.CROWD_PT_main)))
@@ -224,7 +224,7 @@ check_closed(op, ctx)
 assert any(m.startswith("physics") for _, m, _ in seen), seen
 fractions = [f for f, _, _ in seen]
 assert fractions == sorted(fractions), fractions
-assert "physics_fell" in CrowdResult.load(settings.result_path).extras
+assert "physics_fell" in CrowdResult.load(stored()).extras
 assert settings.physics_status.startswith("physics: ")
 assert op.reports == [({'INFO'}, f"Animate: 2 agents; {settings.physics_status}")], op.reports
 rigs = sorted(o.name for o in bpy.data.collections["Crowd"].objects if o.type == 'ARMATURE')

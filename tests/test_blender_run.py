@@ -82,7 +82,7 @@ assert "Crowd" not in after["collections"] and "Crowd Plans" not in after["colle
 # A result file that is not one.
 Path("junk.npz").write_bytes(b"not a zip")
 expect_error(bpy.ops.crowd.apply_result, "junk.npz", filepath=str(Path("junk.npz").resolve()))
-expect_error(bpy.ops.crowd.export_usd, "Animate first", filepath=str(Path("x.usdc").resolve()))
+expect_error(bpy.ops.crowd.export_usd, "no baked crowd", "press Animate", filepath=str(Path("x.usdc").resolve()))
 expect_error(bpy.ops.crowd.export_usd, ".usdc", filepath=str(Path("x.abc").resolve()))
 print("OK")
 ''', tmp_path, env={"TRACE_PACE_PYTHON": str(bare / "bin" / "python")})
@@ -119,14 +119,13 @@ rigs = sorted(o.name for o in bpy.data.collections["Crowd"].objects if o.type ==
 assert rigs == sorted(f"{o.name} rig" for o in (a, b, c))
 assert len([o for o in bpy.data.collections["Crowd"].objects if o.type == 'MESH']) == 3
 assert scene.frame_end - scene.frame_start + 1 == 6 * 24 + 1  # 6 s at the scene's 24 fps
-result_path = settings.result_path
-assert os.path.isfile(result_path)
+assert stored() is not None and stored("plan_uid") == stored()
 counts = {k: len(getattr(bpy.data, k)) for k in ("objects", "armatures", "actions", "meshes")}
 assert bpy.ops.crowd.animate() == {'FINISHED'}  # again: replaces, never piles up
 assert {k: len(getattr(bpy.data, k)) for k in counts} == counts
 
 # The rig follows the engine's motion.
-res = CrowdResult.load(settings.result_path)
+res = CrowdResult.load(stored())
 scene.frame_set(scene.frame_start + 30)
 rig = bpy.data.objects[f"{a.name} rig"]
 i = res.agent_ids.index(a.name)

@@ -1,6 +1,7 @@
 """Write a crowd's motion as UsdSkel with pxr (usd-core): one SkelRoot per agent, or shared prototypes.
 
-Layout (Z up, metres, time code = frame):
+Layout (Z up, metres, time code = frame number: `frame_start` + k holds the motion's frame k, at
+timeCodesPerSecond = framesPerSecond = the motion's fps):
   /Crowd/<agent>            SkelRoot
       Skel                  Skeleton: SMPL joint paths, bind = rest pose in world, rest = joint-local
       Skel/Anim             SkelAnimation: per-frame joint translations, rotations, scales
@@ -83,7 +84,7 @@ def _define_body(stage, root_path: Sdf.Path, shape: BodyShape, paths: list[str])
     return skel
 
 
-def _write_animation(stage, anim_path: Sdf.Path, paths, rest, root_positions, quats):
+def _write_animation(stage, anim_path: Sdf.Path, paths, rest, root_positions, quats, frame_start=0):
     anim = UsdSkel.Animation.Define(stage, anim_path)
     anim.CreateJointsAttr(paths)
     local = _local_translations(rest).astype(np.float32)
@@ -97,8 +98,8 @@ def _write_animation(stage, anim_path: Sdf.Path, paths, rest, root_positions, qu
     layer = stage.GetEditTarget().GetLayer()
     with Sdf.ChangeBlock():
         for f in range(len(root_positions)):
-            layer.SetTimeSample(translations.GetPath(), f, Vt.Vec3fArray.FromNumpy(frames[f]))
-            layer.SetTimeSample(rotations.GetPath(), f, Vt.QuatfArray.FromNumpy(xyzw[f]))
+            layer.SetTimeSample(translations.GetPath(), frame_start + f, Vt.Vec3fArray.FromNumpy(frames[f]))
+            layer.SetTimeSample(rotations.GetPath(), frame_start + f, Vt.QuatfArray.FromNumpy(xyzw[f]))
     return anim
 
 
@@ -114,8 +115,11 @@ def _prim_names(agent_ids):
 
 
 def write_crowd_usd(path, motion: dict, agent_ids: list[str], instanced: bool = False, progress=None,
-                    bodies=None) -> None:
+                    bodies=None, frame_start: int = 0) -> None:
     """Write ``motion`` (the keys of kinematic.animate) to a .usd/.usda/.usdc file.
+
+    Frame k of the motion is written at time code ``frame_start + k`` (a Blender scene's first frame: 1, or
+    1001 in a shot that starts there); the stage's rate is ``motion["fps"]``.
 
     ``bodies`` (one per agent, e.g. smpl_model.SmplBody) replaces the BodyShapes in motion["body_shapes"].
     """
@@ -133,8 +137,9 @@ def write_crowd_usd(path, motion: dict, agent_ids: list[str], instanced: bool = 
     UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     stage.SetTimeCodesPerSecond(fps)
     stage.SetFramesPerSecond(fps)
-    stage.SetStartTimeCode(0)
-    stage.SetEndTimeCode(frames - 1)
+    frame_start = int(frame_start)
+    stage.SetStartTimeCode(frame_start)
+    stage.SetEndTimeCode(frame_start + frames - 1)
     crowd = UsdGeom.Xform.Define(stage, "/Crowd")
     stage.SetDefaultPrim(crowd.GetPrim())
     paths = joint_paths()
@@ -169,12 +174,12 @@ def write_crowd_usd(path, motion: dict, agent_ids: list[str], instanced: bool = 
             prim.GetReferences().AddInternalReference(prototypes[body_key[i]])
             prim.SetInstanceable(True)
             anim = _write_animation(stage, Sdf.Path(f"/Crowd/Animations/{name}"), paths, rest,
-                                    root_positions[i], quats[i])
+                                    root_positions[i], quats[i], frame_start)
             UsdSkel.BindingAPI.Apply(prim).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
         else:
             skel = _define_body(stage, agent_path, shape, paths)
             anim = _write_animation(stage, skel.GetPath().AppendChild("Anim"), paths, rest,
-                                    root_positions[i], quats[i])
+                                    root_positions[i], quats[i], frame_start)
             UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
         if progress is not None:
             progress.report((i + 1) / n, f"USD: agent {i + 1}/{n}")

@@ -2,8 +2,9 @@
 
     python -m trace_pace_addon.worker --scene SCENE.json --out RESULT.npz --planner orca|trace
         --motion none|kinematic|physics [--policy FILE] [--bodies] [--usd OUT.usdc [--instanced]]
-        [--samples N --seed S ...]
-    python -m trace_pace_addon.worker --from-result IN.npz --out RESULT.npz [--bodies] [--usd OUT.usdc]
+        [--plan-from PLAN.npz] [--samples N --seed S ...]
+    python -m trace_pace_addon.worker --from-result IN.npz [--out RESULT.npz] [--bodies]
+        [--usd OUT.usdc [--fps F] [--frame-start S]]
 
 stdout carries one JSON object per line: {"progress": f, "message": m} while working, then
 {"result": path} (exit 0), {"error": message} (exit 1) or {"cancelled": true} (exit 2). SIGTERM cancels;
@@ -13,6 +14,9 @@ extras `bake_rest_joints` (N, 24, 3) and a skinned body per agent, `bake_body_ve
 shared `bake_body_faces`, `bake_body_joint_indices` and `bake_body_joint_weights`. A physics result also
 gets extras `physics_summary` (the engine's summary lines) and `physics_event_kinds` (the names that
 `physics_event_kind` indexes), so the add-on shows the outcome without importing the engine.
+`--plan-from` gives motion to the plans of an earlier result of the same scene instead of planning again
+(kinematic motion: the open loop). `--fps` resamples the motion written to USD to a scene's frame rate and
+`--frame-start` numbers its frames from the scene's first frame, as the Blender bake does.
 """
 from __future__ import annotations
 
@@ -46,13 +50,16 @@ def build_parser() -> argparse.ArgumentParser:
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--scene", help="CrowdScene JSON to plan (and animate)")
     src.add_argument("--from-result", help="an existing CrowdResult .npz (add bodies or write USD)")
-    p.add_argument("--out", required=True, help="CrowdResult .npz to write")
+    p.add_argument("--out", help="CrowdResult .npz to write (optional with --from-result and --usd)")
     p.add_argument("--planner", choices=("orca", "trace"), default="orca")
     p.add_argument("--motion", choices=("none", "kinematic", "physics"), default="none")
     p.add_argument("--policy", help="physics tracker weights (default assets/pace/tracker.pt)")
     p.add_argument("--bodies", action="store_true", help="add rest skeletons and skinned bodies for baking")
     p.add_argument("--usd", help="also write the crowd as UsdSkel (.usd, .usda or .usdc)")
     p.add_argument("--instanced", action="store_true")
+    p.add_argument("--fps", type=float, help="USD: resample the motion to this frame rate")
+    p.add_argument("--frame-start", type=int, default=0, help="USD: the time code of the motion's first frame")
+    p.add_argument("--plan-from", help="with --scene: animate this result's plans (kinematic) instead of planning")
     p.add_argument("--seed", type=int, help="override the scene's seed")
     add_trace_options(p)
     return p
@@ -103,25 +110,55 @@ def run(args, progress: Progress) -> Path:
         scene = CrowdScene.from_json(args.scene)  # validate before loading any heavy stage
         if args.seed is not None:
             scene.seed = args.seed
-        from .pipeline import run_pipeline
         share = 0.9 if (args.usd or args.bodies) else 1.0
-        result = run_pipeline(scene, args.planner, args.motion, progress.sub(0.0, share),
-                              planner_options(args) or None, policy=args.policy)
+        if args.plan_from:
+            if args.motion != "kinematic":
+                raise ValueError("--plan-from: only kinematic motion follows a finished plan (physics replans)")
+            from .pipeline import animate
+            plan = CrowdResult.load(args.plan_from)
+            if plan.agent_ids != [a.id for a in scene.agents]:
+                raise ValueError("--plan-from: the plan's agents are not the scene's")
+            plan.motion, plan.extras = {}, {k: v for k, v in plan.extras.items() if not k.startswith(("bake_", "physics_"))}
+            progress.report(0.0, "animating the current plan")
+            result = animate(scene, plan, args.motion, progress.sub(0.0, share), policy=args.policy)
+        else:
+            from .pipeline import run_pipeline
+            result = run_pipeline(scene, args.planner, args.motion, progress.sub(0.0, share),
+                                  planner_options(args) or None, policy=args.policy)
     else:
         result = CrowdResult.load(args.from_result)
+    if args.out is None and not (args.from_result and args.usd):
+        raise ValueError("--out is needed (it may be left out only with --from-result and --usd)")
     if args.bodies:
         if not result.has_motion:
             raise ValueError("--bodies needs motion: run with --motion kinematic or physics")
         progress.report(0.92, "making bodies")
         add_bodies(result)
     add_physics_summary(result)
-    out = result.save(args.out)
+    out = result.save(args.out) if args.out else None
     if args.usd:
-        from .pipeline import write_usd
         progress.report(0.95, "writing USD")
-        write_usd(result, args.usd, instanced=args.instanced)
+        write_usd(result, args.usd, args.instanced, args.fps, args.frame_start)
     progress.report(1.0, "done")
-    return out
+    return out if out is not None else Path(args.usd)
+
+
+def write_usd(result, path, instanced: bool = False, fps: Optional[float] = None, frame_start: int = 0) -> None:
+    """The crowd as UsdSkel, resampled to `fps` (default the motion's own) with frames from `frame_start`."""
+    if not result.has_motion:
+        raise ValueError("this result has no motion to write (it was only planned)")
+    path = Path(path)
+    if path.suffix not in (".usd", ".usda", ".usdc"):
+        raise ValueError(f"USD path {str(path)!r} must end in .usd, .usda or .usdc")
+    from .frames import resample
+    from .usd_writer import write_crowd_usd
+    motion = dict(result.motion)
+    if fps is not None:
+        root, quats = resample(np.asarray(motion["root_positions"], dtype=np.float64),
+                               np.asarray(motion["joint_quaternions"], dtype=np.float64), float(motion["fps"]), fps)
+        motion.update(fps=float(fps), root_positions=root, joint_quaternions=quats)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_crowd_usd(str(path), motion, result.agent_ids, instanced=instanced, frame_start=frame_start)
 
 
 def _raise_cancelled(signum, frame):
@@ -130,8 +167,8 @@ def _raise_cancelled(signum, frame):
 
 def _remove_outputs(args) -> None:
     """A run that did not finish leaves none of its files (a half-written USD included)."""
-    out = Path(args.out)
-    for path in (out, out.with_name(out.name + ".part.npz"), Path(args.usd) if args.usd else None):
+    out = Path(args.out) if args.out else None
+    for path in (out, out.with_name(out.name + ".part.npz") if out else None, Path(args.usd) if args.usd else None):
         if path is not None and path.exists():
             path.unlink()
 
