@@ -20,9 +20,13 @@ rejected with the key that is wrong. Version-1 files load (without the optional 
 """
 from __future__ import annotations
 
+import os
+import tempfile
+import unicodedata
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Iterator, Optional
 
 import numpy as np
 
@@ -39,8 +43,74 @@ BAKE_EXTRAS = {"bake_rest_joints": ("N", 24, 3), "bake_body_vertices": ("N", "V"
                "bake_body_joint_indices": ("V", "k"), "bake_body_joint_weights": ("V", "k")}
 
 
+MAX_ID_LENGTH = 128  # = scene.MAX_ID_LENGTH: ids are stored fixed-width, so their length is bounded
+MAX_SEED = 2**63 - 1  # stored as int64 (scenes give at most scene.MAX_SEED)
+MAX_RESULT_BYTES = 16 * 2**30  # uncompressed arrays of one result file
+
+
 class ResultError(ValueError):
     """A CrowdResult that does not hold together; the message names the key."""
+
+
+class OutputError(ResultError):
+    """An output file that cannot be written (a folder in the way, no permission, a full disk)."""
+
+
+@contextmanager
+def atomic_output(path: str | Path, what: str = "output") -> Iterator[Path]:
+    """Write a file atomically: yields a fresh temporary path in the same folder (same suffix, unpredictable
+    name), which is renamed over `path` only when the block succeeds. On any failure (an exception, a
+    full disk, a cancel) the temporary file is removed and whatever was at `path` is left exactly as it
+    was. A symlink at `path` is replaced, never written through. OS errors become an OutputError naming
+    `what` and the path."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{what} {str(path)!r}: is a folder, not a file")
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:64]}.", suffix=".part" + path.suffix, dir=folder)
+    except OSError as e:
+        raise OutputError(f"{what} {str(path)!r}: cannot write in {str(folder)!r} "
+                          f"({e.strerror or type(e).__name__})") from None
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        _unlink_quietly(tmp)
+        raise OutputError(f"{what} {str(path)!r}: cannot write it ({e.strerror or type(e).__name__})") from None
+    except BaseException:
+        _unlink_quietly(tmp)
+        raise
+
+
+def _unlink_quietly(path: Path) -> None:
+    try:
+        path.unlink()
+    except OSError:
+        pass
+
+
+def check_agent_id(value, where: str = "agent_ids") -> str:
+    """An id a result can store and give back unchanged: a non-empty string of at most MAX_ID_LENGTH
+    characters, with no control characters (NUL included: fixed-width storage drops trailing NULs) and no
+    lone surrogates (they cannot be written as UTF-8)."""
+    if not isinstance(value, str) or not value:
+        raise ResultError(f"{where}: expected a non-empty string, got {type(value).__name__}")
+    if len(value) > MAX_ID_LENGTH:
+        raise ResultError(f"{where}: an id of {len(value)} characters, longer than the supported {MAX_ID_LENGTH}")
+    for ch in value:
+        if unicodedata.category(ch) in ("Cc", "Cs"):
+            raise ResultError(f"{where}: id {value[:40]!r} contains the character U+{ord(ch):04X} "
+                              "(control characters and lone surrogates cannot be stored)")
+    return value
 
 
 def _array(value, dtype) -> np.ndarray:
@@ -268,8 +338,13 @@ class CrowdResult:
 
     def validate(self) -> None:
         n = len(self.agent_ids)
+        for k, agent_id in enumerate(self.agent_ids):
+            check_agent_id(agent_id, f"agent_ids[{k}]")
         if len(set(self.agent_ids)) != n:
             raise ResultError("agent_ids: ids must be unique")
+        if isinstance(self.seed, (bool, np.bool_)) or not isinstance(self.seed, (int, np.integer)) \
+                or not 0 <= int(self.seed) <= MAX_SEED:
+            raise ResultError(f"seed: expected a whole number in 0..{MAX_SEED}")
         if not (np.isfinite(self.plan_dt) and self.plan_dt > 0):
             raise ResultError(f"plan_dt: must be a positive number, got {self.plan_dt}")
         p, h = self.plan_positions, self.plan_headings
@@ -343,7 +418,6 @@ class CrowdResult:
     def save(self, path: str | Path) -> Path:
         self.validate()
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {
             "version": np.int64(RESULT_VERSION),
             "agent_ids": np.array(self.agent_ids, dtype=np.str_),
@@ -365,28 +439,42 @@ class CrowdResult:
             arrays[k] = np.asarray(v, dtype=np.str_ if k == "joint_names" else None)
         for k, v in self.extras.items():
             arrays[f"extra_{k}"] = np.asarray(v)
-        tmp = path.with_name(path.name + ".part.npz")
-        np.savez_compressed(tmp, **arrays)
-        tmp.replace(path)  # never leave a half-written result behind
+        with atomic_output(path, "result file") as tmp:  # never leave a half-written result behind
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, **arrays)
         return path
 
     @classmethod
     def load(cls, path: str | Path) -> "CrowdResult":
+        """Read a result file. Every array's header is checked against the bytes the file really holds
+        before anything is allocated; a truncated, corrupt or forged file is a ResultError naming it."""
         path = Path(path)
         if not path.is_file():
             raise ResultError(f"result file {str(path)!r} does not exist")
+        _check_npz(path)
+        try:
+            return cls._load(path)
+        except ResultError:
+            raise
+        except (OSError, ValueError, TypeError, KeyError, IndexError, EOFError, MemoryError, OverflowError) as e:
+            raise ResultError(f"{path}: not a readable CrowdResult .npz ({type(e).__name__})") from None
+        except Exception as e:  # zipfile.BadZipFile, zlib.error and the like from a corrupt archive
+            raise ResultError(f"{path}: not a readable CrowdResult .npz ({type(e).__name__})") from None
+
+    @classmethod
+    def _load(cls, path: Path) -> "CrowdResult":
         try:
             z = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as e:
-            raise ResultError(f"{path}: not a CrowdResult .npz ({e})") from None
+            raise ResultError(f"{path}: not a CrowdResult .npz ({type(e).__name__})") from None
         with z:
             for key in ("version", "agent_ids", "plan_dt", "plan_positions", "plan_headings"):
                 if key not in z.files:
                     raise ResultError(f"{key}: missing from {path}")
-            try:
-                version = int(z["version"])
-            except (TypeError, ValueError):
-                raise ResultError(f"version: not a version number in {path}") from None
+            raw_version = z["version"]
+            if raw_version.shape != () or raw_version.dtype.kind not in "iu":
+                raise ResultError(f"version: not a version number in {path}")
+            version = int(raw_version)
             if version not in READABLE_VERSIONS:
                 raise ResultError(f"version: unknown result version {version} (this engine reads "
                                   f"{', '.join(map(str, READABLE_VERSIONS))})")
@@ -415,3 +503,30 @@ class CrowdResult:
                        planner=str(z["planner"]) if "planner" in z.files else "",
                        seed=int(z["seed"]) if "seed" in z.files else 0, motion=motion, extras=extras,
                        version=version, **planned, **parts)
+
+
+def _check_npz(path: Path) -> None:
+    """Bound a result file before reading it: a zip of .npy members whose headers claim no more data than
+    each member holds, MAX_RESULT_BYTES in all (no decompression or header bombs)."""
+    import zipfile
+
+    from numpy.lib import format as npy
+
+    try:
+        with zipfile.ZipFile(path) as zf:
+            members = zf.infolist()
+            if sum(m.file_size for m in members) > MAX_RESULT_BYTES:
+                raise ResultError(f"{path}: its arrays would take more than {MAX_RESULT_BYTES} bytes")
+            for m in members:
+                with zf.open(m) as f:
+                    version = npy.read_magic(f)
+                    read = npy.read_array_header_1_0 if version == (1, 0) else npy.read_array_header_2_0
+                    shape, _, dtype = read(f, max_header_size=10_000)
+                    claimed = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                    if dtype.hasobject or claimed > m.file_size:
+                        raise ResultError(f"{m.filename.removesuffix('.npy')}: the array header in {path} "
+                                          "does not match its data (corrupt or forged file)")
+    except ResultError:
+        raise
+    except Exception as e:  # BadZipFile, zlib.error, ValueError of a bad header, OSError, ...
+        raise ResultError(f"{path}: not a readable CrowdResult .npz ({type(e).__name__})") from None

@@ -14,6 +14,8 @@ which gives the same first-hit heights. Vertices no ray hits get the mesh's lowe
 """
 from __future__ import annotations
 
+import json
+import struct
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -21,13 +23,90 @@ import numpy as np
 
 _TRIANGLE_BATCH_POINTS = 2_000_000  # candidate (triangle, vertex) pairs tested per vectorised pass
 MAX_GRID_POINTS = 50_000_000
+MAX_GLTF_JSON_BYTES = 16 * 2**20
+
+
+class TerrainFileError(ValueError):
+    """A terrain file that cannot be used; the message says why without quoting the file's contents."""
+
+
+def check_npy(path: str | Path, max_points: int) -> tuple[tuple, np.dtype]:
+    """Shape and dtype of a `.npy` heightfield from its header alone, before any array is allocated:
+    a 2-D real (integer or float) array of at most `max_points` values that the file really holds."""
+    from numpy.lib import format as npy
+
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            version = npy.read_magic(f)
+            if version == (1, 0):
+                shape, fortran, dtype = npy.read_array_header_1_0(f, max_header_size=10_000)
+            elif version in ((2, 0), (3, 0)):
+                shape, fortran, dtype = npy.read_array_header_2_0(f, max_header_size=10_000)
+            else:
+                raise TerrainFileError(f"unknown .npy format version {version}")
+            offset = f.tell()
+    except TerrainFileError:
+        raise
+    except (OSError, ValueError, SyntaxError, EOFError, struct.error) as e:
+        raise TerrainFileError(f"not a readable .npy file ({type(e).__name__})") from None
+    if dtype.hasobject or dtype.kind not in "iuf":
+        raise TerrainFileError(f"expected real numbers (integer or float), the file holds {dtype}")
+    if len(shape) != 2 or min(shape) < 1:
+        raise TerrainFileError(f"expected a 2-D array, the file holds shape {shape}")
+    count = int(np.prod(shape, dtype=object))
+    if count > max_points:
+        raise TerrainFileError(f"{shape[0]} x {shape[1]} values, more than the supported {max_points}")
+    if count * dtype.itemsize > size - offset:
+        raise TerrainFileError(f"truncated: its header says {shape} {dtype}, the file is {size} bytes")
+    return tuple(shape), dtype
+
+
+def gltf_uris(path: str | Path) -> list[str]:
+    """The external (non-`data:`) buffer and image URIs of a .gltf or .glb file, percent-decoded."""
+    from urllib.parse import unquote
+
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            if path.suffix.lower() == ".glb":
+                head = f.read(20)
+                if len(head) < 20 or head[:4] != b"glTF":
+                    raise TerrainFileError("not a binary glTF file")
+                length, kind = struct.unpack("<II", head[12:20])
+                if kind != 0x4E4F534A or length > MAX_GLTF_JSON_BYTES:
+                    raise TerrainFileError("not a binary glTF file (bad JSON chunk)")
+                text = f.read(length)
+            else:
+                text = f.read(MAX_GLTF_JSON_BYTES + 1)
+                if len(text) > MAX_GLTF_JSON_BYTES:
+                    raise TerrainFileError(f"glTF JSON larger than {MAX_GLTF_JSON_BYTES} bytes")
+        doc = json.loads(text.decode("utf-8"))
+    except TerrainFileError:
+        raise
+    except (OSError, ValueError, RecursionError, struct.error) as e:
+        raise TerrainFileError(f"not a readable glTF file ({type(e).__name__})") from None
+    if not isinstance(doc, dict):
+        raise TerrainFileError("not a glTF file")
+    uris = []
+    for key in ("buffers", "images"):
+        items = doc.get(key, [])
+        for item in items if isinstance(items, list) else []:
+            uri = item.get("uri") if isinstance(item, dict) else None
+            if isinstance(uri, str) and not uri.startswith("data:"):
+                uris.append(unquote(uri))
+    return uris
 
 
 class Heightfield:
     """Ground heights on a regular grid; see the module docstring for the layout."""
 
     def __init__(self, origin: Sequence[float], cell: float, heights: np.ndarray):
-        heights = np.asarray(heights, dtype=np.float64)
+        heights = np.asarray(heights)
+        if heights.dtype.kind not in "iuf":
+            raise ValueError(f"heights: expected real numbers, got {heights.dtype}")
+        heights = heights.astype(np.float64, copy=False)
         if heights.ndim != 2 or min(heights.shape) < 1:
             raise ValueError(f"heights: expected a 2-D grid, got shape {heights.shape}")
         if not np.isfinite(heights).all():
@@ -78,8 +157,10 @@ class Heightfield:
 
             try:
                 mesh = trimesh.load(terrain.mesh, force="mesh")
-            except Exception as e:  # trimesh raises many types for unreadable files
-                raise SceneError(f"terrain.mesh: cannot read {terrain.mesh!r} ({e})") from None
+            except Exception as e:  # trimesh raises many types for unreadable files; never quote their text
+                raise SceneError(f"terrain.mesh: cannot read {terrain.mesh!r} as a mesh ({type(e).__name__})") from None
+            if not hasattr(mesh, "faces") or not hasattr(mesh, "vertices"):
+                raise SceneError(f"terrain.mesh: {terrain.mesh!r} holds no triangle mesh")
             if Path(terrain.mesh).suffix.lower() in (".glb", ".gltf"):
                 v = np.asarray(mesh.vertices)
                 mesh = trimesh.Trimesh(np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1), mesh.faces, process=False)
@@ -87,13 +168,20 @@ class Heightfield:
                 raise SceneError(f"terrain.mesh: {terrain.mesh!r} has no triangles")
             return cls.from_mesh(mesh, cell=terrain.cell)
         if terrain.heightfield is not None:
+            from .scene import MAX_TERRAIN_HEIGHT, MAX_TERRAIN_POINTS
+
             try:
+                check_npy(terrain.heightfield, MAX_TERRAIN_POINTS)
                 heights = np.load(terrain.heightfield, allow_pickle=False)
-            except (ValueError, OSError) as e:
-                raise SceneError(f"terrain.heightfield: cannot read {terrain.heightfield!r} as .npy ({e})") from None
-            if heights.ndim != 2 or not np.issubdtype(heights.dtype, np.number) or not np.isfinite(heights).all():
-                raise SceneError(f"terrain.heightfield: expected a finite 2-D number array, got "
-                                 f"{heights.dtype} {heights.shape}")
+            except TerrainFileError as e:
+                raise SceneError(f"terrain.heightfield: {terrain.heightfield!r}: {e}") from None
+            except (ValueError, OSError, EOFError) as e:
+                raise SceneError(f"terrain.heightfield: cannot read {terrain.heightfield!r} as .npy "
+                                 f"({type(e).__name__})") from None
+            if (heights.ndim != 2 or heights.dtype.kind not in "iuf" or not np.isfinite(heights).all()
+                    or np.abs(heights).max() > MAX_TERRAIN_HEIGHT):
+                raise SceneError(f"terrain.heightfield: expected a finite 2-D array of real heights within "
+                                 f"+-{MAX_TERRAIN_HEIGHT:g} m (MAX_TERRAIN_HEIGHT), got {heights.dtype} {heights.shape}")
             return cls(terrain.origin, terrain.cell, heights)
         if terrain.heights is not None:
             return cls(terrain.origin, terrain.cell, np.asarray(terrain.heights, dtype=np.float64))

@@ -1,0 +1,324 @@
+"""Issue 14: every bad input a clear one-line error naming the field, every write atomic, files confined,
+costs bounded. Each test reproduces one case of the issue."""
+import copy
+import json
+import os
+import zipfile
+
+import numpy as np
+import pytest
+
+from trace_pace_addon import scene as scene_mod
+from trace_pace_addon.result import CrowdResult, ResultError, atomic_output
+from trace_pace_addon.scene import CrowdScene, SceneError
+
+
+def base():
+    return {"version": 1, "duration": 2.0, "seed": 1,
+            "agents": [{"id": "a", "position": [0.0, 0.0], "waypoints": [{"position": [3.0, 0.0]}]},
+                       {"id": "b", "position": [0.0, 2.0]}]}
+
+
+def rejects(data, *fragments, **kw):
+    with pytest.raises(SceneError) as info:
+        CrowdScene.from_dict(data, **kw)
+    msg = str(info.value)
+    assert "\n" not in msg
+    for f in fragments:
+        assert f in msg, f"{f!r} not in {msg!r}"
+    return msg
+
+
+def rejects_file(tmp_path, raw: bytes, *fragments):
+    path = tmp_path / "scene.json"
+    path.write_bytes(raw)
+    with pytest.raises(SceneError) as info:
+        CrowdScene.from_json(path)
+    msg = str(info.value)
+    for f in fragments:
+        assert f in msg, f"{f!r} not in {msg!r}"
+    return msg
+
+
+# ---------------------------------------------------------------- JSON text
+
+
+def test_huge_number_literals_name_the_field(tmp_path):
+    text = json.dumps(base())
+    rejects_file(tmp_path, text.replace('"duration": 2.0', '"duration": ' + "9" * 400).encode(), "duration")
+    rejects_file(tmp_path, text.replace('"seed": 1', '"seed": ' + "1" * 5000).encode(), "seed")
+    rejects_file(tmp_path, text.replace('"duration": 2.0', '"duration": 1' + "0" * 400 + ".5").encode(), "duration")
+
+
+def test_huge_python_int_is_not_an_overflow():
+    d = base()
+    d["duration"] = 10 ** 400
+    rejects(d, "duration")
+
+
+def test_deep_nesting(tmp_path):
+    rejects_file(tmp_path, b'{"version": 1, "agents": ' + b"[" * 100_000 + b"]" * 100_000 + b"}", "nested too deeply")
+
+
+@pytest.mark.parametrize("encoding", ["latin-1", "utf-16"])
+def test_non_utf8_file(tmp_path, encoding):
+    d = base()
+    d["agents"][0]["id"] = "caf\u00e9"
+    rejects_file(tmp_path, json.dumps(d, ensure_ascii=False).encode(encoding), "not UTF-8")
+
+
+def test_utf8_with_bom_is_read(tmp_path):
+    path = tmp_path / "s.json"
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(base()).encode())
+    assert len(CrowdScene.from_json(path).agents) == 2
+
+
+def test_duplicate_keys(tmp_path):
+    text = json.dumps(base()).replace('"duration": 2.0', '"duration": 2.0, "duration": 3.0')
+    rejects_file(tmp_path, text.encode(), "duplicate key 'duration'")
+
+
+def test_version_true():
+    d = base()
+    d["version"] = True
+    rejects(d, "version", "unknown version True")
+
+
+# ---------------------------------------------------------------- ranges
+
+
+@pytest.mark.parametrize("seed", [2 ** 63, 2 ** 32])
+def test_seed_bounded(seed):
+    d = base()
+    d["seed"] = seed
+    rejects(d, "seed", "MAX_SEED")
+
+
+@pytest.mark.parametrize("duration", [0.01, 0.05])
+def test_tiny_duration(duration):
+    d = base()
+    d["duration"] = duration
+    rejects(d, "duration", "MIN_DURATION")
+
+
+@pytest.mark.parametrize("field,value", [("position", [1e20, 0.0]), ("heading", 1e308)])
+def test_absurd_agent_values(field, value):
+    d = base()
+    d["agents"][0][field] = value
+    rejects(d, f"agents[0] (id 'a').{field}", "out of range")
+
+
+def test_absurd_waypoint():
+    d = base()
+    d["agents"][0]["waypoints"] = [{"position": [1e300, 0.0]}]
+    rejects(d, "agents[0] (id 'a').waypoints[0].position[0]", "out of range")
+
+
+def test_scene_too_wide_for_the_map():
+    d = base()
+    d["agents"][1]["position"] = [490.0, 0.0]
+    rejects(d, "MAX_SCENE_EXTENT")
+
+
+def test_too_many_polygon_vertices():
+    d = base()
+    ring = [[100 + 5 * np.cos(t), 5 * np.sin(t)] for t in np.linspace(0, 2 * np.pi, 6000, endpoint=False)]
+    d["obstacles"] = [{"polygon": ring}]
+    rejects(d, "obstacles[0].polygon", "MAX_POLYGON_VERTICES")
+
+
+def test_body_disk_on_obstacle_edge():
+    d = base()
+    d["obstacles"] = [{"polygon": [[0.1, -1.0], [2.0, -1.0], [2.0, 1.0], [0.1, 1.0]]}]
+    rejects(d, "agents[0] (id 'a').position", "overlaps an obstacle")
+
+
+# ---------------------------------------------------------------- ids
+
+
+@pytest.mark.parametrize("bad,what", [("\ud800", "lone surrogate"), ("a\u0000", "control character"),
+                                      ("x" * 1_000_000, "MAX_ID_LENGTH")])
+def test_bad_ids(bad, what):
+    d = base()
+    d["agents"][1]["id"] = bad
+    rejects(d, "agents[1].id", what)
+
+
+def test_result_refuses_ids_it_cannot_store():
+    ok = dict(plan_dt=0.1, plan_positions=np.zeros((2, 3, 2)), plan_headings=np.zeros((2, 3)))
+    for ids in (["a", "a\u0000"], ["\ud800", "b"]):
+        with pytest.raises(ResultError, match="agent_ids"):
+            CrowdResult(agent_ids=ids, **ok)
+    with pytest.raises(ResultError, match="seed"):
+        CrowdResult(agent_ids=["a", "b"], seed=2 ** 63, **ok)
+
+
+# ---------------------------------------------------------------- terrain
+
+
+@pytest.mark.parametrize("value,what", [("1.5", "heights[0][1]"), (True, "heights[0][1]"),
+                                        (1e308, "MAX_TERRAIN_HEIGHT")])
+def test_terrain_heights_types_and_size(value, what):
+    d = base()
+    d["terrain"] = {"heights": [[0.0, value], [0.0, 0.0]]}
+    rejects(d, "terrain.heights", what)
+
+
+def test_complex_heightfield(tmp_path):
+    np.save(tmp_path / "h.npy", np.ones((3, 3), dtype=complex))
+    d = base()
+    d["terrain"] = {"heightfield": "h.npy"}
+    rejects(d, "terrain.heightfield", "real numbers", base_dir=tmp_path)
+
+
+def test_forged_npy_header(tmp_path):
+    np.save(tmp_path / "h.npy", np.zeros((2, 2)))
+    raw = (tmp_path / "h.npy").read_bytes().replace(b"(2, 2)", b"(99999, 99999)".ljust(6))
+    (tmp_path / "h.npy").write_bytes(raw)
+    d = base()
+    d["terrain"] = {"heightfield": "h.npy"}
+    rejects(d, "terrain.heightfield", "h.npy", base_dir=tmp_path)
+
+
+@pytest.mark.parametrize("path,what", [("a\u0000b.obj", "NUL"), ("x" * 300 + ".obj", "too long")])
+def test_bad_terrain_paths(tmp_path, path, what):
+    d = base()
+    d["terrain"] = {"mesh": path}
+    rejects(d, "terrain.mesh", what, base_dir=tmp_path)
+
+
+def test_terrain_files_stay_in_the_scene_folder(tmp_path):
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "ground.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (tmp_path / "scene" / "link.obj").symlink_to(tmp_path / "ground.obj")
+    d = base()
+    for path in ("../ground.obj", str(tmp_path / "ground.obj"), "link.obj", "/etc/passwd.obj"):
+        d["terrain"] = {"mesh": path}
+        msg = rejects(d, "terrain.mesh", "outside the scene's folder", base_dir=tmp_path / "scene")
+        assert "does not exist" not in msg  # no existence oracle for outside files
+    d["terrain"] = {"mesh": "../ground.obj"}
+    scene = CrowdScene.from_dict(d, base_dir=tmp_path / "scene", allow_outside_files=True)
+    assert scene.terrain.mesh == str((tmp_path / "ground.obj").resolve())
+
+
+def test_zip_and_other_suffixes_refused(tmp_path):
+    with zipfile.ZipFile(tmp_path / "t.zip", "w") as z:
+        z.writestr("a.obj", "v 0 0 0\n")
+    d = base()
+    d["terrain"] = {"mesh": "t.zip"}
+    rejects(d, "terrain.mesh", "must end in", base_dir=tmp_path)
+
+
+def test_gltf_buffer_outside_the_folder(tmp_path):
+    (tmp_path / "scene").mkdir()
+    (tmp_path / "secret.bin").write_bytes(b"secret contents" * 10)
+    gltf = {"asset": {"version": "2.0"}, "buffers": [{"uri": "../secret.bin", "byteLength": 150}]}
+    (tmp_path / "scene" / "t.gltf").write_text(json.dumps(gltf))
+    d = base()
+    d["terrain"] = {"mesh": "t.gltf"}
+    msg = rejects(d, "terrain.mesh", "outside the scene's folder", base_dir=tmp_path / "scene")
+    assert "secret contents" not in msg
+
+
+def test_unreadable_mesh_error_does_not_echo_contents(tmp_path):
+    from trace_pace_addon.terrain import Heightfield
+
+    (tmp_path / "t.obj").write_text("SECRET-LINE 1 2 3\n")
+    d = base()
+    d["terrain"] = {"mesh": "t.obj"}
+    scene = CrowdScene.from_dict(d, base_dir=tmp_path)
+    try:
+        Heightfield.from_terrain(scene.terrain)
+    except SceneError as e:
+        assert "SECRET" not in str(e)
+
+
+# ---------------------------------------------------------------- costs
+
+
+def test_validating_many_agents_needs_no_n_by_n_matrix():
+    import tracemalloc
+
+    n = 20_000
+    side = int(np.ceil(np.sqrt(n)))
+    agents = [{"id": f"a{i}", "position": [(i % side) * 1.0 - 70, (i // side) * 1.0 - 70]} for i in range(n)]
+    tracemalloc.start()
+    CrowdScene.from_dict({"version": 1, "duration": 1.0, "agents": agents})
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 400 * 2 ** 20, peak  # an N x N float matrix alone would be 3.2 GB
+
+
+def test_overlap_still_reported_with_the_first_pair():
+    d = base()
+    d["agents"].append({"id": "c", "position": [0.3, 0.0]})
+    rejects(d, "agents[2] (id 'c').position", "overlaps agent 'a'")
+
+
+# ---------------------------------------------------------------- result files
+
+
+def small_result():
+    return CrowdResult(agent_ids=["a", "b"], plan_dt=0.1, plan_positions=np.zeros((2, 3, 2)),
+                       plan_headings=np.zeros((2, 3)))
+
+
+@pytest.mark.parametrize("damage", ["truncate", "flip", "empty", "header"])
+def test_corrupt_result_files(tmp_path, damage):
+    path = small_result().save(tmp_path / "r.npz")
+    raw = bytearray(path.read_bytes())
+    if damage == "truncate":
+        raw = raw[: len(raw) // 2]
+    elif damage == "flip":
+        for k in range(60, len(raw) - 100, 7):
+            raw[k] ^= 0xFF
+    elif damage == "empty":
+        raw = b""
+    else:  # a forged header asking for a huge array
+        with zipfile.ZipFile(path, "w") as z:
+            z.writestr("plan_positions.npy", b"\x93NUMPY\x01\x00v\x00{'descr': '<f8', 'fortran_order': False, "
+                       b"'shape': (100000, 100000, 2), }".ljust(118) + b"\n")
+        raw = path.read_bytes()
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ResultError, match="r.npz"):
+        CrowdResult.load(path)
+
+
+def test_result_save_to_a_folder_is_refused(tmp_path):
+    with pytest.raises(ResultError, match="is a folder"):
+        small_result().save(tmp_path)
+
+
+def test_atomic_output_keeps_the_old_file_on_failure(tmp_path):
+    target = tmp_path / "out.txt"
+    target.write_text("old")
+    with pytest.raises(RuntimeError):
+        with atomic_output(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("killed")
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.txt"]
+
+
+def test_atomic_output_replaces_a_symlink_not_its_target(tmp_path):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    link = tmp_path / "r.npz"
+    link.symlink_to(victim)
+    small_result().save(link)
+    assert victim.read_text() == "keep"
+    assert not link.is_symlink()
+    assert CrowdResult.load(link).agent_ids == ["a", "b"]
+
+
+def test_read_only_folder_is_one_clear_error(tmp_path):
+    if os.geteuid() == 0:
+        pytest.skip("root writes into read-only folders")
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o500)
+    try:
+        with pytest.raises(ResultError, match="cannot write"):
+            small_result().save(folder / "r.npz")
+    finally:
+        folder.chmod(0o700)
