@@ -3,7 +3,7 @@ import math
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty
+from bpy.props import EnumProperty, FloatProperty, IntProperty
 from mathutils import Vector
 
 from . import crowd_objects
@@ -61,13 +61,28 @@ class CROWD_OT_scatter_agents(bpy.types.Operator):
     bl_idname = "crowd.scatter_agents"
     bl_label = "Scatter Agents"
     bl_options = {'REGISTER', 'UNDO'}
+    # All in the redo panel; count and seed start from the sidebar's Count and the scene's Seed.
+    count: IntProperty(name="Count", default=10, min=1, max=2000)
+    seed: IntProperty(name="Seed", default=0, min=0)
+    radius: FloatProperty(name="Radius", description="Each new agent's collision radius (spacing is twice it "
+                          "plus the social distance)", default=0.3, min=0.05, max=1.5, unit='LENGTH')
+    heading_mode: EnumProperty(name="Heading", items=(
+        ('RANDOM', "Random", "Every agent faces a random direction"),
+        ('DIRECTION', "Direction", "Every agent faces the given direction")), default='RANDOM')
+    direction: FloatProperty(name="Direction", description="Heading of every agent (0 = +X, counter-clockwise)",
+                             default=0.0, subtype='ANGLE')
 
     def execute(self, context):
+        settings = context.scene.trace_pace
+        if not self.properties.is_property_set("count"):
+            self.count = settings.scatter_count
+        if not self.properties.is_property_set("seed"):
+            self.seed = settings.seed
+        settings.scatter_count = self.count
         surface = context.active_object
         if surface is None or surface.type != 'MESH':
             self.report({'ERROR'}, "Select a mesh to scatter agents over")
             return {'CANCELLED'}
-        settings = context.scene.trace_pace
         depsgraph = context.evaluated_depsgraph_get()
         verts, tris = world_mesh(surface, depsgraph)
         corners = verts[tris]
@@ -83,11 +98,11 @@ class CROWD_OT_scatter_agents(bpy.types.Operator):
                     if len(hull) >= 3:
                         hulls.append(hull)
         taken = [np.array(a.matrix_world.translation[:2]) for a in crowd_objects.agents(context.scene)]
-        spacing = 2 * 0.3 + settings.social_distance
-        rng = np.random.default_rng(settings.seed)
+        spacing = 2 * self.radius + settings.social_distance
+        rng = np.random.default_rng(self.seed)
         placed = []
-        for _ in range(settings.scatter_count * 50):
-            if len(placed) == settings.scatter_count:
+        for _ in range(self.count * 50):
+            if len(placed) == self.count:
                 break
             t = rng.choice(len(tris), p=area / area.sum())
             u, v = rng.random(2)
@@ -97,12 +112,15 @@ class CROWD_OT_scatter_agents(bpy.types.Operator):
             if any(np.hypot(*(p[:2] - q)) < spacing for q in taken) or any(_inside(h, p[:2]) for h in hulls):
                 continue
             taken.append(p[:2])
-            placed.append(_new_agent(context, Vector(p), float(rng.uniform(-math.pi, math.pi))))
+            heading = float(rng.uniform(-math.pi, math.pi))  # drawn either way: same seed, same places
+            ob = _new_agent(context, Vector(p), heading if self.heading_mode == 'RANDOM' else self.direction)
+            ob.trace_pace.radius = self.radius
+            placed.append(ob)
         if not placed:
             self.report({'ERROR'}, f"No room for agents on '{surface.name}'")
             return {'CANCELLED'}
-        if len(placed) < settings.scatter_count:
-            self.report({'WARNING'}, f"Only {len(placed)} of {settings.scatter_count} agents fit on '{surface.name}'")
+        if len(placed) < self.count:
+            self.report({'WARNING'}, f"Only {len(placed)} of {self.count} agents fit on '{surface.name}'")
         _select_only(context, placed)
         return {'FINISHED'}
 

@@ -138,6 +138,22 @@ xy = np.array([ag.location[:2] for ag in agents])
 d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 99
 assert d.min() >= 0.6 and np.abs(xy).max() <= 20, (d.min(), np.abs(xy).max())
 assert not any(abs(x) < 1 and 4 < y < 6 for x, y in xy)
+# The redo panel's options: count, seed, radius (spacing) and one heading for all.
+bpy.ops.object.select_all(action='DESELECT')
+bpy.context.view_layer.objects.active = ground
+assert bpy.ops.crowd.scatter_agents(count=6, seed=3, radius=0.6, heading_mode='DIRECTION', direction=1.0) == {'FINISHED'}
+new = [ag for ag in crowd_objects.agents(scene) if ag not in agents]
+assert len(new) == 6 and settings.scatter_count == 6
+assert all(abs(ag.trace_pace.radius - 0.6) < 1e-6 and abs(ag.rotation_euler.z - 1.0) < 1e-6 for ag in new)
+xy_new = np.array([ag.location[:2] for ag in new])
+d = np.linalg.norm(xy_new[:, None] - xy_new[None], axis=-1) + np.eye(6) * 99
+assert d.min() >= 1.2 + settings.social_distance - 1e-6, d.min()
+bpy.data.batch_remove(new)
+bpy.context.view_layer.objects.active = ground
+assert bpy.ops.crowd.scatter_agents(count=6, seed=3, radius=0.6) == {'FINISHED'}  # same seed, same places
+again = [ag for ag in crowd_objects.agents(scene) if ag not in agents]
+assert np.allclose(np.array([ag.location[:2] for ag in again]), xy_new)
+assert len({round(ag.rotation_euler.z, 4) for ag in again}) == 6  # random headings
 bpy.context.view_layer.objects.active = cube
 bpy.ops.object.select_all(action='DESELECT')
 bpy.context.view_layer.objects.active = scene.objects["Light"]

@@ -65,6 +65,15 @@ box.location = (3.0, 0.0, 1.0)
 wp = crowd_objects.waypoints_of(a, scene)[0]
 expect_error(bpy.ops.crowd.animate, f"Waypoint '{wp.name}'", "inside an obstacle")
 box.location = (10.0, 10.0, 1.0)
+# A flat plane among the obstacles is refused by name (it used to become a 1 cm obstacle).
+bpy.ops.mesh.primitive_plane_add(size=1.0, location=(8.0, 8.0, 0.0))
+rug = bpy.context.active_object
+rug.name = "Rug"
+for c in rug.users_collection:
+    c.objects.unlink(rug)
+coll.objects.link(rug)
+expect_error(bpy.ops.crowd.plan, "Obstacle 'Rug'", "flat", "Terrain")
+bpy.data.batch_remove([rug, rug.data])
 
 # Off the terrain.
 bpy.ops.mesh.primitive_plane_add(size=8.0, location=(0.0, 0.0, 0.0))
@@ -101,6 +110,11 @@ bpy.ops.mesh.primitive_plane_add(size=20.0, location=(0.0, 0.0, 0.0))
 settings.terrain = bpy.context.active_object
 
 assert bpy.ops.crowd.plan() == {'FINISHED'}
+# Repeat Last / Adjust Last Operation re-run only registered operators, through `execute`, synchronously
+# (freezing the UI while TRACE runs): Plan and Animate are not registered, yet still one undo step each.
+# (The window manager's operator history itself is empty without a window, so the flags are what can be checked.)
+for op_class in (bpy.types.CROWD_OT_plan, bpy.types.CROWD_OT_animate):
+    assert 'REGISTER' not in op_class.bl_options and 'UNDO' in op_class.bl_options
 assert plan_objects() == sorted(f"{o.name} plan" for o in (a, b, c))
 spline = bpy.data.objects[f"{a.name} plan"].data.splines[0]
 start, end = spline.points[0].co, spline.points[len(spline.points) - 1].co
@@ -152,3 +166,5 @@ print("OK")
     for name, n in (("crowd.usdc", 3), ("blender.usdc", 3)):
         stage = Usd.Stage.Open(str(tmp_path / name))
         assert len([p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]) == n, name
+        lights = [p.GetPath() for p in stage.Traverse() if "Light" in p.GetTypeName()]
+        assert not lights, (name, lights)  # the crowd only: not the world's dome light
