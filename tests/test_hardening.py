@@ -322,3 +322,169 @@ def test_read_only_folder_is_one_clear_error(tmp_path):
             small_result().save(folder / "r.npz")
     finally:
         folder.chmod(0o700)
+
+
+# ---------------------------------------------------------------- worker and CLI: outputs
+
+
+@pytest.fixture
+def worker_main():
+    import signal
+
+    from trace_pace_addon import worker
+
+    saved = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+
+    def run(*args):
+        return worker.main([str(a) for a in args])
+    yield run
+    signal.signal(signal.SIGINT, saved[0])
+    signal.signal(signal.SIGTERM, saved[1])
+
+
+def write_scene(tmp_path, data=None):
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(data or base()))
+    return path
+
+
+def test_worker_failure_keeps_earlier_outputs(tmp_path, worker_main, capsys):
+    src = small_result().save(tmp_path / "x.npz")
+    before = src.read_bytes()
+    # --from-result X --out X that fails (no motion for --bodies) must not delete X
+    assert worker_main("--from-result", src, "--out", src, "--bodies") == 1
+    assert src.read_bytes() == before
+    # a failing scene run keeps an earlier --out and --usd
+    (tmp_path / "old.usdc").write_bytes(b"old usd")
+    bad = base()
+    bad["agents"][1]["position"] = [0.1, 0.0]
+    assert worker_main("--scene", write_scene(tmp_path, bad), "--out", src, "--usd", tmp_path / "old.usdc") == 1
+    assert src.read_bytes() == before and (tmp_path / "old.usdc").read_bytes() == b"old usd"
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    assert "overlaps agent" in capsys.readouterr().out
+
+
+def test_worker_from_result_in_place(tmp_path, worker_main, capsys):
+    src = small_result().save(tmp_path / "x.npz")
+    assert worker_main("--from-result", src, "--out", src) == 0
+    assert CrowdResult.load(src).agent_ids == ["a", "b"]
+
+
+def test_worker_out_is_a_folder_refused_before_work(tmp_path, worker_main, capsys):
+    (tmp_path / "out").mkdir()
+    assert worker_main("--scene", write_scene(tmp_path), "--out", tmp_path / "out") == 1
+    line = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert "--out" in line["error"] and "is a folder" in line["error"]
+    assert (tmp_path / "out").is_dir()
+
+
+def test_worker_seed_bounded(tmp_path, worker_main, capsys):
+    assert worker_main("--scene", write_scene(tmp_path), "--out", tmp_path / "r.npz", "--seed", 2 ** 63) == 1
+    assert "--seed" in json.loads(capsys.readouterr().out.splitlines()[-1])["error"]
+
+
+def test_worker_confines_scene_files_unless_allowed(tmp_path, worker_main, capsys):
+    (tmp_path / "s").mkdir()
+    np.save(tmp_path / "h.npy", np.zeros((3, 3)))
+    d = base()
+    d["terrain"] = {"heightfield": "../h.npy"}
+    scene = tmp_path / "s" / "scene.json"
+    scene.write_text(json.dumps(d))
+    assert worker_main("--scene", scene, "--out", tmp_path / "r.npz") == 1
+    assert "outside the scene's folder" in capsys.readouterr().out
+    assert worker_main("--scene", scene, "--out", tmp_path / "r.npz", "--allow-outside-files") == 0
+
+
+def test_worker_sigint_is_a_cancel_without_traceback(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    n = 40
+    agents = [{"id": f"a{i}", "position": [float(i % 8) * 2 - 8, float(i // 8) * 2 - 5],
+               "waypoints": [{"position": [-(float(i % 8) * 2 - 8), -(float(i // 8) * 2 - 5)]}]} for i in range(n)]
+    scene = write_scene(tmp_path, {"version": 1, "duration": 600.0, "agents": agents})
+    out = tmp_path / "r.npz"
+    out.write_bytes(b"earlier")
+    proc = subprocess.Popen([sys.executable, "-m", "trace_pace_addon.worker", "--scene", str(scene), "--out",
+                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = proc.stdout.readline()
+    assert "progress" in first, first + proc.stderr.read()
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and json.loads(stdout.splitlines()[-1]) == {"cancelled": True}
+    assert "Traceback" not in stderr
+    assert out.read_bytes() == b"earlier"
+
+
+class _FakeMotionResult:
+    has_motion = True
+    motion = {}
+    agent_ids = ["a"]
+
+
+def test_write_usd_is_atomic(tmp_path, monkeypatch):
+    import sys
+    import types
+
+    from trace_pace_addon.pipeline import write_usd
+
+    target = tmp_path / "crowd.usdc"
+    target.write_bytes(b"previous export")
+
+    def failing(path, *a, **k):
+        assert path != str(target) and path.endswith(".usdc") and os.path.dirname(path) == str(tmp_path)
+        open(path, "wb").write(b"half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setitem(sys.modules, "trace_pace_addon.usd_writer", types.SimpleNamespace(write_crowd_usd=failing))
+    with pytest.raises(ResultError, match="USD file .*No space left"):
+        write_usd(_FakeMotionResult(), target)
+    assert target.read_bytes() == b"previous export"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["crowd.usdc"]
+
+    def works(path, *a, **k):
+        open(path, "wb").write(b"new export")
+    monkeypatch.setitem(sys.modules, "trace_pace_addon.usd_writer", types.SimpleNamespace(write_crowd_usd=works))
+    write_usd(_FakeMotionResult(), target)
+    assert target.read_bytes() == b"new export"
+
+
+def test_usd_in_a_read_only_folder_is_one_line(tmp_path, monkeypatch):
+    import tempfile
+
+    from trace_pace_addon.pipeline import write_usd
+
+    def denied(*a, **k):
+        raise PermissionError(13, "Permission denied")
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    with pytest.raises(ResultError, match="USD file .*cannot write in .*Permission denied"):
+        write_usd(_FakeMotionResult(), tmp_path / "crowd.usdc")
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    from trace_pace_addon.cli import main
+
+    (tmp_path / "out").mkdir()
+    scene = write_scene(tmp_path)
+    assert main(["plan", str(scene), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--out" in err and "is a folder" in err
+    assert main(["plan", str(scene), "--out", str(tmp_path / "r.npz"), "--seed", str(2 ** 63)]) == 2
+    assert "--seed" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_bytes(json.dumps(base()).encode("utf-16"))
+    assert main(["validate", str(bad)]) == 2
+    assert "not UTF-8" in capsys.readouterr().err
+
+
+def test_cli_failed_run_keeps_earlier_out(tmp_path, capsys):
+    from trace_pace_addon.cli import main
+
+    out = tmp_path / "r.npz"
+    out.write_bytes(b"earlier")
+    (tmp_path / "file").write_text("a file where the USD's folder should be")
+    assert main(["animate", str(write_scene(tmp_path)), "--out", str(out), "--usd",
+                 str(tmp_path / "file" / "c.usdc")]) == 2
+    assert "USD file" in capsys.readouterr().err
+    assert out.read_bytes() == b"earlier"  # the USD failed after planning: --out is not replaced

@@ -6,6 +6,7 @@ Subcommands owned by a stage (data, train, eval, motion) hand their arguments to
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -35,7 +36,13 @@ def _add_planning_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="CrowdResult .npz to write")
     p.add_argument("--plot", help="also draw a top-down PNG of obstacles, plans and waypoints")
     p.add_argument("--seed", type=int, help="override the scene's seed")
+    _add_files_arg(p)
     add_trace_options(p)
+
+
+def _add_files_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--allow-outside-files", action="store_true",
+                   help="let the scene use files outside its own folder (terrain meshes, heightfields)")
 
 
 def add_trace_options(p: argparse.ArgumentParser) -> None:
@@ -64,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("validate", help="check a CrowdScene JSON file and say what is wrong with it")
     p.add_argument("scene")
+    _add_files_arg(p)
 
     p = sub.add_parser("plan", help="plan every agent's path (ORCA baseline or TRACE)")
     _add_planning_args(p)
@@ -98,22 +106,27 @@ def _progress() -> Progress:
     return terminal_progress()
 
 
-def _load_scene(path: str, seed: Optional[int]):
-    from .scene import CrowdScene
-    scene = CrowdScene.from_json(path)
+def _load_scene(path: str, seed: Optional[int], allow_outside_files: bool = False):
+    from .scene import CrowdScene, check_seed
+    scene = CrowdScene.from_json(path, allow_outside_files=allow_outside_files)
     if seed is not None:
-        if seed < 0:
-            raise ValueError("--seed: must be non-negative")
-        scene.seed = seed
+        scene.seed = check_seed(seed, "--seed")
     return scene
 
 
 def _cmd_plan(args, motion: Optional[str]) -> int:
     from .pipeline import run_pipeline, write_usd
-    scene = _load_scene(args.scene, args.seed)
+    from .result import atomic_output
+    from .worker import check_outputs
+    check_outputs(argparse.Namespace(out=args.out, usd=getattr(args, "usd", None)))  # before any work
+    scene = _load_scene(args.scene, args.seed, args.allow_outside_files)
     result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args),
                           policy=getattr(args, "policy", None))
-    out = result.save(args.out)
+    out = Path(args.out)
+    with atomic_output(out, "--out") as staged:  # --out last: a failed USD leaves both earlier files as they were
+        result.save(staged)
+        if getattr(args, "usd", None):
+            write_usd(result, args.usd, instanced=args.instanced)
     print(f"wrote {out} ({result.num_agents} agents, {result.plan_positions.shape[1]} plan steps"
           + (f", {result.motion['root_positions'].shape[1]} motion frames" if result.has_motion else "") + ")")
     if motion == "physics":
@@ -122,7 +135,7 @@ def _cmd_plan(args, motion: Optional[str]) -> int:
     from .result_summary import summary_lines
     print("\n".join(summary_lines(result, scene)))
     if getattr(args, "usd", None):
-        print(f"wrote {write_usd(result, args.usd, instanced=args.instanced)}")
+        print(f"wrote {args.usd}")
     if args.plot:
         from .plot import plot_scene
         plot_scene(scene, result, args.plot)
@@ -241,7 +254,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         if args is None:
             return _delegate(argv[0], argv[1:])
         if args.command == "validate":
-            scene = _load_scene(args.scene, None)
+            scene = _load_scene(args.scene, None, args.allow_outside_files)
             print(f"{args.scene}: valid ({len(scene.agents)} agents, {len(scene.obstacles)} obstacles, "
                   f"{len(scene.groups)} groups, {scene.duration:g} s)")
             return 0
@@ -259,3 +272,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     except _user_errors() as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except Exception as e:  # never a traceback for plan / animate / validate / demo (TRACE_PACE_TRACEBACK=1 shows it)
+        if args is None or os.environ.get("TRACE_PACE_TRACEBACK"):
+            raise
+        print(f"error: {type(e).__name__}: {str(e)[:300]} (a damaged file or a bug; run with TRACE_PACE_TRACEBACK=1 "
+              "for details)", file=sys.stderr)
+        return 1

@@ -130,16 +130,25 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
     return result
 
 
-def write_usd(result: CrowdResult, path: str | Path, instanced: bool = False,
-              progress: Optional[Progress] = None) -> Path:
-    if not result.has_motion:
-        raise PipelineError("USD export needs motion: run with a motion stage (e.g. --motion kinematic)")
+def check_usd_path(path: str | Path) -> Path:
     path = Path(path)
     if path.suffix not in (".usd", ".usda", ".usdc"):
         raise PipelineError(f"USD path {str(path)!r} must end in .usd, .usda or .usdc")
+    return path
+
+
+def write_usd(result: CrowdResult, path: str | Path, instanced: bool = False,
+              progress: Optional[Progress] = None) -> Path:
+    """Write the crowd as UsdSkel, atomically: into a temporary file beside `path` (same suffix), renamed
+    over `path` only once it is complete, so a failure or a kill leaves an earlier export as it was."""
+    from .result import atomic_output
+
+    if not result.has_motion:
+        raise PipelineError("USD export needs motion: run with a motion stage (e.g. --motion kinematic)")
+    path = check_usd_path(path)
     from .usd_writer import write_crowd_usd
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_crowd_usd(str(path), result.motion, result.agent_ids, instanced=instanced, progress=progress)
+    with atomic_output(path, "USD file") as tmp:
+        write_crowd_usd(str(tmp), result.motion, result.agent_ids, instanced=instanced, progress=progress)
     return path
 
 

@@ -7,8 +7,11 @@
         [--usd OUT.usdc [--fps F] [--frame-start S]]
 
 stdout carries one JSON object per line: {"progress": f, "message": m} while working, then
-{"result": path} (exit 0), {"error": message} (exit 1) or {"cancelled": true} (exit 2). SIGTERM cancels;
-the result file is written atomically, so a cancelled or failed run leaves no result behind.
+{"result": path} (exit 0), {"error": message} (exit 1) or {"cancelled": true} (exit 2). SIGTERM and SIGINT
+cancel. Every output is written to a temporary file in its folder and renamed into place only when the
+whole run has succeeded, so a cancelled, killed or failed run leaves the files that were at --out and
+--usd exactly as they were (`--from-result X --out X` included). Output paths are checked before any work.
+Scene files outside the scene's folder are refused unless --allow-outside-files.
 `--bodies` adds what a bake needs that Blender cannot compute itself (no engine dependencies there):
 extras `bake_rest_joints` (N, 24, 3) and a skinned body per agent, `bake_body_vertices` (N, V, 3) with
 shared `bake_body_faces`, `bake_body_joint_indices` and `bake_body_joint_weights`. A physics result also
@@ -61,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame-start", type=int, default=0, help="USD: the time code of the motion's first frame")
     p.add_argument("--plan-from", help="with --scene: animate this result's plans (kinematic) instead of planning")
     p.add_argument("--seed", type=int, help="override the scene's seed")
+    p.add_argument("--allow-outside-files", action="store_true",
+                   help="let the scene use files outside its own folder (terrain meshes, heightfields)")
     add_trace_options(p)
     return p
 
@@ -102,14 +107,28 @@ def add_physics_summary(result) -> None:
     result.extras["physics_event_kinds"] = np.array(EVENT_KINDS, dtype=np.str_)
 
 
-def run(args, progress: Progress) -> Path:
-    from .result import CrowdResult
-    from .scene import CrowdScene
+def check_outputs(args) -> None:
+    """Refuse output paths that cannot work before any planning is done."""
+    from .pipeline import check_usd_path
+    from .result import OutputError
 
+    for flag, value in (("--out", args.out), ("--usd", args.usd)):
+        if value and Path(value).is_dir():
+            raise OutputError(f"{flag} {value!r}: is a folder, not a file")
+    if args.usd:
+        check_usd_path(args.usd)
+
+
+def run(args, progress: Progress) -> Path:
+    from .result import CrowdResult, atomic_output
+    from .scene import CrowdScene, check_seed
+
+    check_outputs(args)
     if args.scene:
-        scene = CrowdScene.from_json(args.scene)  # validate before loading any heavy stage
+        # validate before loading any heavy stage
+        scene = CrowdScene.from_json(args.scene, allow_outside_files=args.allow_outside_files)
         if args.seed is not None:
-            scene.seed = args.seed
+            scene.seed = check_seed(args.seed, "--seed")
         share = 0.9 if (args.usd or args.bodies) else 1.0
         if args.plan_from:
             if args.motion != "kinematic":
@@ -182,12 +201,10 @@ def main(argv: Optional[list[str]] = None) -> int:
         return EXIT_FAILED
     try:
         out = run(args, Progress(lambda f, m: emit(progress=round(f, 4), message=m)))
-    except Cancelled:
-        _remove_outputs(args)
+    except (Cancelled, KeyboardInterrupt):
         emit(cancelled=True)
         return EXIT_CANCELLED
     except ModuleNotFoundError as e:
-        _remove_outputs(args)
         if (e.name or "").startswith(__package__):
             traceback.print_exc()
             emit(error=f"this engine build lacks the stage {e.name!r}")
@@ -196,8 +213,11 @@ def main(argv: Optional[list[str]] = None) -> int:
                    f"into {sys.executable}")
         return EXIT_FAILED
     except Exception as e:  # every failure becomes one clear line for the client; details go to stderr
-        _remove_outputs(args)
-        traceback.print_exc()
+        from .pipeline import PipelineError
+        from .result import ResultError
+        from .scene import SceneError
+        if not isinstance(e, (SceneError, ResultError, PipelineError)):  # user input errors need no traceback
+            traceback.print_exc()
         emit(error=str(e) or type(e).__name__)
         return EXIT_FAILED
     emit(result=str(out.resolve()))
