@@ -61,6 +61,34 @@ def test_plan_animate_bodies_usd(tmp_path):
     code, lines = _worker("--from-result", "r.npz", "--out", "again.npz", "--usd", "d.usdc", cwd=tmp_path)
     assert code == 0 and (tmp_path / "d.usdc").stat().st_size > 1000, lines
 
+    # On a scene's frames: resampled to 24 fps, numbered from 1001 (no result file needed for that).
+    code, lines = _worker("--from-result", "r.npz", "--usd", "e.usda", "--fps", 24, "--frame-start", 1001,
+                          cwd=tmp_path)
+    assert code == 0 and lines[-1] == {"result": str(tmp_path / "e.usda")}, lines
+    from pxr import Usd
+    stage = Usd.Stage.Open(str(tmp_path / "e.usda"))
+    last = 1001 + int(np.floor((f - 1) / 30.0 * 24 + 1e-9))
+    assert stage.GetTimeCodesPerSecond() == 24 and (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (1001, last)
+    anim = [p for p in stage.Traverse() if p.GetTypeName() == "SkelAnimation"][0]
+    times = anim.GetAttribute("translations").GetTimeSamples()
+    assert times[0] == 1001 and times[-1] == last and len(times) == last - 1000
+    root = np.array(anim.GetAttribute("translations").Get(1001 + 4))[0]  # t = 4/24 s = source frame 5
+    assert np.allclose(root, result.motion["root_positions"][0, 5], atol=1e-4)
+
+    # Motion for the plans of an earlier result instead of planning again: the same paths.
+    plan_only = CrowdResult(agent_ids=result.agent_ids, plan_dt=result.plan_dt, plan_positions=result.plan_positions,
+                            plan_headings=result.plan_headings)
+    plan_only.save(tmp_path / "plan.npz")
+    code, lines = _worker("--scene", scene, "--plan-from", "plan.npz", "--out", "m.npz", "--motion", "kinematic",
+                          cwd=tmp_path)
+    assert code == 0 and "animating the current plan" in [ln.get("message") for ln in lines], lines
+    again = CrowdResult.load(tmp_path / "m.npz")
+    assert np.allclose(again.plan_positions, result.plan_positions)
+    assert np.allclose(again.motion["root_positions"], result.motion["root_positions"], atol=1e-5)
+    code, lines = _worker("--scene", scene, "--plan-from", "plan.npz", "--out", "p.npz", "--motion", "physics",
+                          cwd=tmp_path)
+    assert code == 1 and "only kinematic" in lines[-1]["error"] and not (tmp_path / "p.npz").exists()
+
 
 def test_errors_are_one_json_line_and_leave_no_files(tmp_path):
     wall = {"polygon": [[-1, -1], [1, -1], [1, 1], [-1, 1]], "height": 2.0}
