@@ -488,3 +488,46 @@ def test_cli_failed_run_keeps_earlier_out(tmp_path, capsys):
                  str(tmp_path / "file" / "c.usdc")]) == 2
     assert "USD file" in capsys.readouterr().err
     assert out.read_bytes() == b"earlier"  # the USD failed after planning: --out is not replaced
+
+
+# ---------------------------------------------------------------- ORCA costs
+
+
+def test_orca_many_vertex_obstacle_is_fast_and_routed_around():
+    import time
+
+    from trace_pace_addon.orca import plan_orca
+
+    ring = [[5 * np.cos(t), 5 * np.sin(t)] for t in np.linspace(0, 2 * np.pi, 1000, endpoint=False)]
+    scene = CrowdScene.from_dict({"version": 1, "duration": 20.0, "obstacles": [{"polygon": ring}], "agents": [
+        {"id": "a", "position": [-8.0, 0.3], "waypoints": [{"position": [8.0, 0.0]}]},
+        {"id": "b", "position": [8.0, 3.0], "waypoints": [{"position": [-8.0, -3.0]}]}]})
+    start = time.perf_counter()
+    pos, _ = plan_orca(scene)
+    assert time.perf_counter() - start < 20  # was 45 s in RVO2's obstacle tree alone
+    np.testing.assert_allclose(pos[:, -1], [[8.0, 0.0], [-8.0, -3.0]], atol=0.2)
+    assert (np.linalg.norm(pos, axis=-1) > 5.0 + 0.3 - 0.05).all()  # never through the ring
+
+
+def test_orca_sparse_roadmap_for_many_obstacles():
+    import time
+
+    import rvo2
+
+    from trace_pace_addon.orca import ROADMAP_DENSE_NODES, _Roadmap, add_obstacles
+
+    side = 25  # 625 squares, 2500 vertices
+    obstacles = [[[x, y], [x + 1, y], [x + 1, y + 1], [x, y + 1]]
+                 for k in range(side * side) for x, y in [((k % side) * 4.0, (k // side) * 4.0)]]
+    sim = rvo2.PyRVOSimulator(1 / 60, 15, 10, 3.5, 3.5, 0.3, 2.0)
+    add_obstacles(sim, obstacles)
+    start = time.perf_counter()
+    roadmap = _Roadmap(sim, obstacles, [], 0.3)
+    assert len(roadmap.nodes) > ROADMAP_DENSE_NODES and roadmap.sparse
+    goal = (side * 4.0 - 1.5, side * 4.0 - 1.5)
+    costs = roadmap._node_costs(goal)
+    assert time.perf_counter() - start < 20  # all pairs: 3 million visibility queries
+    assert np.isfinite(costs).all()
+    # shortest paths through the grid are close to the straight line (the corridors are straight)
+    straight = np.hypot(*(roadmap.nodes - goal).T)
+    assert (costs >= straight - 1e-9).all() and (costs <= 1.25 * straight + 2.0).all()

@@ -34,6 +34,38 @@ STOPPED_SPEED = 0.05  # below this speed the heading is held, not taken from the
 NEIGHBOR_DIST, MAX_NEIGHBORS, TIME_HORIZON, TIME_HORIZON_OBST = 15.0, 10, 3.5, 3.5  # generator means
 MIN_MAX_SPEED = 2.0  # the generator's max speed; raised for agents asked to walk faster
 ROADMAP_MARGIN = 0.2  # roadmap nodes sit this far beyond an agent's radius from obstacles
+# Up to ROADMAP_DENSE_NODES roadmap nodes every pair is tested for visibility (quadratic, exact visibility
+# graph); above it each node is linked only to its ROADMAP_NEIGHBOURS nearest nodes (a KD-tree), goals to
+# their ROADMAP_NEIGHBOURS nearest, and shortest paths are one Dijkstra per goal: n log n, not n^2.
+ROADMAP_DENSE_NODES = 200
+ROADMAP_NEIGHBOURS = 16
+ROADMAP_TRIES = 64  # visible-node candidates tried per query in the sparse roadmap
+# RVO2 builds its obstacle tree in time cubic in one polygon's vertices (a 1000-vertex ring takes 45 s), so a
+# polygon of more than SIMPLE_POLYGON_VERTICES vertices is given to RVO2 and the roadmap simplified: for an
+# obstacle an outer approximation (grown by `tol`, simplified by `tol`: it contains the obstacle, and lies
+# within 2 `tol` of it), for a walkable area an inner one; `tol` starts at SIMPLIFY_TOLERANCE and doubles
+# until the vertex count fits. Polygons within the count are used exactly as given.
+SIMPLE_POLYGON_VERTICES = 64
+SIMPLIFY_TOLERANCE = 0.02  # metres
+
+
+def simplified(points, outward: bool = True) -> list:
+    """The polygon's rings for RVO2: [exterior] as given when it has at most SIMPLE_POLYGON_VERTICES
+    vertices, else the exterior rings of a simplified outer (obstacle) or inner (walkable) approximation."""
+    pts = [(float(x), float(y)) for x, y in points]
+    if len(pts) <= SIMPLE_POLYGON_VERTICES:
+        return [pts]
+    from shapely.geometry import Polygon
+
+    poly = Polygon(pts)
+    tol = SIMPLIFY_TOLERANCE
+    while True:
+        approx = poly.buffer(tol if outward else -tol, join_style="mitre").simplify(tol, preserve_topology=True)
+        parts = [g for g in getattr(approx, "geoms", [approx]) if not g.is_empty]
+        rings = [list(g.exterior.coords[:-1]) for g in parts]
+        if sum(len(r) for r in rings) <= SIMPLE_POLYGON_VERTICES or tol >= 0.5:
+            return rings
+        tol *= 2
 
 
 def ccw(points) -> list[tuple[float, float]]:
@@ -46,16 +78,19 @@ def ccw(points) -> list[tuple[float, float]]:
 def add_obstacles(sim, obstacles: Sequence, walkable: Sequence = ()) -> None:
     """Add obstacle polygons (any orientation) and walkable-area boundaries to an RVO2 simulator."""
     for poly in obstacles:
-        sim.addObstacle(ccw(poly))
+        for ring in simplified(poly, outward=True):
+            sim.addObstacle(ccw(ring))
     if walkable:
         from shapely.geometry import Polygon
         from shapely.ops import unary_union
 
         free = unary_union([Polygon(p) for p in walkable])
         for part in getattr(free, "geoms", [free]):
-            sim.addObstacle(ccw(part.exterior.coords[:-1])[::-1])  # clockwise: agents stay inside
+            for ring in simplified(part.exterior.coords[:-1], outward=False):
+                sim.addObstacle(ccw(ring)[::-1])  # clockwise: agents stay inside
             for hole in part.interiors:
-                sim.addObstacle(ccw(hole.coords[:-1]))
+                for ring in simplified(hole.coords[:-1], outward=True):
+                    sim.addObstacle(ccw(ring))
     sim.processObstacles()
 
 
@@ -85,7 +120,8 @@ class _Roadmap:
         clearance = radius + ROADMAP_MARGIN
         rings = []
         if obstacles:
-            grown = unary_union([Polygon(o).buffer(clearance, join_style="mitre") for o in obstacles])
+            grown = unary_union([Polygon(ring).buffer(clearance, join_style="mitre")
+                                 for o in obstacles for ring in simplified(o, outward=True)])
             for part in getattr(grown, "geoms", [grown]):
                 rings += [part.exterior] + list(part.interiors)
         if walkable:
@@ -95,13 +131,36 @@ class _Roadmap:
         nodes = [pt for ring in rings for pt in ring.coords[:-1]]
         self.nodes = np.array(nodes, dtype=np.float64).reshape(-1, 2)
         n = len(self.nodes)
+        self._to_goal: dict = {}
+        self.sparse = n > ROADMAP_DENSE_NODES
+        if self.sparse:
+            self._build_sparse()
+            return
         graph = np.zeros((n, n))
         for i in range(n):
             for j in range(i + 1, n):
                 if self._visible(self.nodes[i], self.nodes[j]):
                     graph[i, j] = graph[j, i] = max(float(np.hypot(*(self.nodes[i] - self.nodes[j]))), 1e-9)
         self.between = shortest_path(graph, method="D", directed=False) if n else graph
-        self._to_goal: dict = {}
+
+    def _build_sparse(self) -> None:
+        from scipy.sparse import coo_matrix
+        from scipy.spatial import cKDTree
+
+        n = len(self.nodes)
+        self.tree = cKDTree(self.nodes)
+        k = min(ROADMAP_NEIGHBOURS + 1, n)
+        _, near = self.tree.query(self.nodes, k=k)
+        pairs = {(min(i, int(j)), max(i, int(j))) for i in range(n) for j in np.atleast_1d(near[i]) if int(j) != i}
+        rows, cols, lengths = [], [], []
+        for i, j in sorted(pairs):
+            if self._visible(self.nodes[i], self.nodes[j]):
+                d = max(float(np.hypot(*(self.nodes[i] - self.nodes[j]))), 1e-9)
+                rows += [i, j]
+                cols += [j, i]
+                lengths += [d, d]
+        self.edges = (np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64), np.array(lengths))
+        self._coo = coo_matrix
 
     def _visible(self, p, q) -> bool:
         return bool(self.sim.queryVisibility(tuple(map(float, p)), tuple(map(float, q)), self.radius * 0.95))
@@ -109,9 +168,29 @@ class _Roadmap:
     def _node_costs(self, goal: tuple) -> np.ndarray:
         """Per node, the shortest path length to `goal` (inf where unreachable)."""
         if goal not in self._to_goal:
-            direct = np.array([np.hypot(*(nd - goal)) if self._visible(nd, goal) else np.inf for nd in self.nodes])
-            self._to_goal[goal] = (self.between + direct[None]).min(axis=1) if len(direct) else direct
+            if self.sparse:
+                self._to_goal[goal] = self._sparse_costs(goal)
+            else:
+                direct = np.array([np.hypot(*(nd - goal)) if self._visible(nd, goal) else np.inf
+                                   for nd in self.nodes])
+                self._to_goal[goal] = (self.between + direct[None]).min(axis=1) if len(direct) else direct
         return self._to_goal[goal]
+
+    def _sparse_costs(self, goal: tuple) -> np.ndarray:
+        from scipy.sparse.csgraph import dijkstra
+
+        n = len(self.nodes)
+        _, near = self.tree.query(goal, k=min(ROADMAP_NEIGHBOURS, n))
+        rows, cols, lengths = (list(a) for a in self.edges)
+        for j in np.atleast_1d(near):
+            j = int(j)
+            if self._visible(self.nodes[j], goal):
+                d = max(float(np.hypot(*(self.nodes[j] - goal))), 1e-9)
+                rows += [n, j]
+                cols += [j, n]
+                lengths += [d, d]
+        graph = self._coo((lengths, (rows, cols)), shape=(n + 1, n + 1)).tocsr()
+        return dijkstra(graph, directed=False, indices=n)[:n]
 
     def next_target(self, pos: np.ndarray, goal) -> np.ndarray:
         """Where to head now on the way to `goal`: the goal if it is visible, else the best visible node."""
@@ -120,8 +199,8 @@ class _Roadmap:
             return np.asarray(goal)
         costs = self._node_costs(goal)
         best, best_cost = None, np.inf
-        for k in np.argsort(costs + np.hypot(*(self.nodes - pos).T)):
-            if not np.isfinite(costs[k]):
+        for tries, k in enumerate(np.argsort(costs + np.hypot(*(self.nodes - pos).T))):
+            if not np.isfinite(costs[k]) or (self.sparse and tries >= ROADMAP_TRIES):
                 break
             if self._visible(pos, self.nodes[k]):
                 best, best_cost = k, costs[k]
