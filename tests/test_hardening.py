@@ -531,3 +531,174 @@ def test_orca_sparse_roadmap_for_many_obstacles():
     # shortest paths through the grid are close to the straight line (the corridors are straight)
     straight = np.hypot(*(roadmap.nodes - goal).T)
     assert (costs >= straight - 1e-9).all() and (costs <= 1.25 * straight + 2.0).all()
+
+
+# ---------------------------------------------------------------- seeded fuzz (no hypothesis in the environment)
+
+JUNK = [None, True, False, 0, -1, 1e308, -1e308, float("nan"), float("inf"), 10 ** 400, 2 ** 63, "", "x", "\ud800",
+        "a\u0000", [], [[]], [1], [1, 2, 3], {}, {"x": 1}, [[0, 0], [1, 1]], 0.5, -0.5, 1e-300, "1.0", [None, None],
+        [[1e20, 0], [0, 1e20], [1, 1]], 7, 600.0001, 2.5, [[0, 0], [1, 0], [1, 1]]]
+
+
+def _leaves(value, path=()):
+    yield path
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _leaves(v, path + (k,))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            yield from _leaves(v, path + (i,))
+
+
+def _set(data, path, value):
+    for key in path[:-1]:
+        data = data[key]
+    data[path[-1]] = value
+
+
+def fuzz_base():
+    d = base()
+    d.update(groups=[["a", "b"]], obstacles=[{"polygon": [[2.0, 3.0], [4.0, 3.0], [4.0, 5.0]], "height": 1.0}],
+             walkable=[[[-20, -20], [20, -20], [20, 20], [-20, 20]]],
+             guidance={"social_distance": 0.2, "weights": {"waypoint": 1.0}},
+             terrain={"heights": [[0.0, 0.1], [0.2, 0.3]], "origin": [-1, -1], "cell": 0.5})
+    d["agents"][0].update(past=[[-0.1, 0.0], [0.0, 0.0]], body={"height": 1.7, "gender": "male", "radius": 0.3})
+    d["agents"][0]["waypoints"][0]["time"] = 1.5
+    return d
+
+
+def test_fuzz_scene_dicts_end_in_success_or_one_line():
+    rng = np.random.default_rng(14)
+    for trial in range(600):
+        d = copy.deepcopy(fuzz_base())
+        for _ in range(int(rng.integers(1, 4))):
+            paths = [p for p in _leaves(d) if p]
+            path = paths[int(rng.integers(len(paths)))]
+            choice = rng.random()
+            if choice < 0.8:
+                _set(d, path, copy.deepcopy(JUNK[int(rng.integers(len(JUNK)))]))
+            elif isinstance(path[-1], str):
+                parent = d
+                for key in path[:-1]:
+                    parent = parent[key]
+                del parent[path[-1]]
+        try:
+            CrowdScene.from_dict(d)
+        except SceneError as e:
+            assert "\n" not in str(e) and len(str(e)) < 400, (trial, str(e)[:500])
+
+
+def test_fuzz_scene_bytes_end_in_success_or_one_line(tmp_path):
+    rng = np.random.default_rng(15)
+    raw = json.dumps(fuzz_base()).encode()
+    path = tmp_path / "s.json"
+    for trial in range(300):
+        b = bytearray(raw)
+        for _ in range(int(rng.integers(1, 6))):
+            b[int(rng.integers(len(b)))] = int(rng.integers(256))
+        path.write_bytes(bytes(b))
+        try:
+            CrowdScene.from_json(path)
+        except SceneError as e:
+            assert "\n" not in str(e), (trial, str(e)[:500])
+
+
+def test_fuzz_result_bytes_end_in_success_or_result_error(tmp_path):
+    rng = np.random.default_rng(16)
+    raw = small_result().save(tmp_path / "r.npz").read_bytes()
+    path = tmp_path / "f.npz"
+    for trial in range(200):
+        b = bytearray(raw)
+        if rng.random() < 0.3:
+            b = b[: int(rng.integers(len(b)))]
+        for _ in range(int(rng.integers(1, 8))):
+            if b:
+                b[int(rng.integers(len(b)))] = int(rng.integers(256))
+        path.write_bytes(bytes(b))
+        try:
+            CrowdResult.load(path)
+        except ResultError:
+            pass
+
+
+def test_fuzz_worker_arguments_end_in_one_json_line(tmp_path, worker_main, capsys):
+    rng = np.random.default_rng(17)
+    scene = write_scene(tmp_path)
+    small_result().save(tmp_path / "x.npz")
+    pool = ["--scene", str(scene), "--from-result", str(tmp_path / "x.npz"), "--out", str(tmp_path / "o.npz"),
+            str(tmp_path), "--usd", "a.abc", "--seed", "-1", str(2 ** 70), "--bodies", "--planner", "nope",
+            "--motion", "none", "--samples", "0", "\udcff", "--steps", "x", "--allow-outside-files"]
+    for trial in range(60):
+        args = [pool[int(k)] for k in rng.integers(len(pool), size=int(rng.integers(0, 7)))]
+        code = worker_main(*args)
+        lines = capsys.readouterr().out.splitlines()
+        assert code in (0, 1, 2) and lines, (trial, args)
+        assert set(json.loads(lines[-1])) & {"result", "error", "cancelled"}, (trial, args, lines[-1])
+
+
+# ---------------------------------------------------------------- fault injection
+
+
+def test_full_disk_keeps_the_earlier_result(tmp_path):
+    """A size-limited process (RLIMIT_FSIZE, as a full disk: writes fail with EFBIG) cannot replace --out."""
+    import resource
+    import signal
+    import subprocess
+    import sys
+
+    agents = [{"id": f"a{i}", "position": [float(i), 0.0], "waypoints": [{"position": [float(i), 20.0]}]}
+              for i in range(30)]
+    scene = write_scene(tmp_path, {"version": 1, "duration": 20.0, "agents": agents})
+    out = tmp_path / "r.npz"
+    out.write_bytes(b"earlier")
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
+
+    proc = subprocess.run([sys.executable, "-m", "trace_pace_addon.worker", "--scene", str(scene), "--out", str(out)],
+                          capture_output=True, text=True, preexec_fn=limit, timeout=120)
+    last = json.loads(proc.stdout.splitlines()[-1])
+    assert proc.returncode == 1 and "--out" in last["error"] and "cannot write" in last["error"], last
+    assert out.read_bytes() == b"earlier"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npz", "scene.json"]
+
+
+def test_kill_9_during_a_write_keeps_the_earlier_file(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    target = tmp_path / "r.npz"
+    target.write_bytes(b"earlier")
+    code = ("import sys, time\nfrom trace_pace_addon.result import atomic_output\n"
+            "with atomic_output(sys.argv[1]) as tmp:\n    f = open(tmp, 'wb')\n"
+            "    while True:\n        f.write(b'x' * 1000); f.flush(); print('w', flush=True); time.sleep(0.01)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(target)], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "w"
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    assert target.read_bytes() == b"earlier"
+
+
+def test_worker_write_usd_is_atomic(tmp_path, monkeypatch):
+    import sys
+    import types
+
+    from trace_pace_addon import worker
+
+    target = tmp_path / "crowd.usda"
+    target.write_bytes(b"previous export")
+
+    def failing(path, *a, **k):
+        assert path != str(target) and path.endswith(".usda")
+        open(path, "wb").write(b"half")
+        raise RuntimeError("killed")
+
+    monkeypatch.setitem(sys.modules, "trace_pace_addon.usd_writer", types.SimpleNamespace(write_crowd_usd=failing))
+    with pytest.raises(RuntimeError):
+        worker.write_usd(_FakeMotionResult(), target)
+    assert target.read_bytes() == b"previous export"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["crowd.usda"]

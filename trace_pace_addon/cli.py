@@ -124,7 +124,7 @@ def _cmd_plan(args, motion: Optional[str]) -> int:
                           policy=getattr(args, "policy", None))
     out = Path(args.out)
     with atomic_output(out, "--out") as staged:  # --out last: a failed USD leaves both earlier files as they were
-        result.save(staged)
+        result.save(staged, atomic=False)
         if getattr(args, "usd", None):
             write_usd(result, args.usd, instanced=args.instanced)
     print(f"wrote {out} ({result.num_agents} agents, {result.plan_positions.shape[1]} plan steps"

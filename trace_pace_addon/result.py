@@ -415,7 +415,9 @@ class CrowdResult:
 
     # ------------------------------------------------------------ file format
 
-    def save(self, path: str | Path) -> Path:
+    def save(self, path: str | Path, atomic: bool = True) -> Path:
+        """Validate and write the result. `atomic` (default): into a temporary file beside `path`, renamed
+        over it when complete (see atomic_output); False writes `path` directly (a caller's staged file)."""
         self.validate()
         path = Path(path)
         arrays = {
@@ -439,6 +441,10 @@ class CrowdResult:
             arrays[k] = np.asarray(v, dtype=np.str_ if k == "joint_names" else None)
         for k, v in self.extras.items():
             arrays[f"extra_{k}"] = np.asarray(v)
+        if not atomic:
+            with open(path, "wb") as f:
+                np.savez_compressed(f, **arrays)
+            return path
         with atomic_output(path, "result file") as tmp:  # never leave a half-written result behind
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, **arrays)

@@ -28,6 +28,7 @@ import json
 import signal
 import sys
 import traceback
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Optional
 
@@ -154,12 +155,15 @@ def run(args, progress: Progress) -> Path:
         progress.report(0.92, "making bodies")
         add_bodies(result)
     add_physics_summary(result)
-    out = result.save(args.out) if args.out else None
-    if args.usd:
-        progress.report(0.95, "writing USD")
-        write_usd(result, args.usd, args.instanced, args.fps, args.frame_start)
+    # --out is renamed into place last, after the USD: a failure anywhere leaves both earlier files as they were
+    with (atomic_output(args.out, "--out") if args.out else nullcontext()) as staged:
+        if staged is not None:
+            result.save(staged, atomic=False)
+        if args.usd:
+            progress.report(0.95, "writing USD")
+            write_usd(result, args.usd, args.instanced, args.fps, args.frame_start)
     progress.report(1.0, "done")
-    return out if out is not None else Path(args.usd)
+    return Path(args.out) if args.out else Path(args.usd)
 
 
 def write_usd(result, path, instanced: bool = False, fps: Optional[float] = None, frame_start: int = 0) -> None:
@@ -176,24 +180,18 @@ def write_usd(result, path, instanced: bool = False, fps: Optional[float] = None
         root, quats = resample(np.asarray(motion["root_positions"], dtype=np.float64),
                                np.asarray(motion["joint_quaternions"], dtype=np.float64), float(motion["fps"]), fps)
         motion.update(fps=float(fps), root_positions=root, joint_quaternions=quats)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    write_crowd_usd(str(path), motion, result.agent_ids, instanced=instanced, frame_start=frame_start)
+    from .result import atomic_output
+    with atomic_output(path, "--usd") as tmp:  # a temporary file beside it (same suffix), renamed when complete
+        write_crowd_usd(str(tmp), motion, result.agent_ids, instanced=instanced, frame_start=frame_start)
 
 
 def _raise_cancelled(signum, frame):
     raise Cancelled("cancelled")
 
 
-def _remove_outputs(args) -> None:
-    """A run that did not finish leaves none of its files (a half-written USD included)."""
-    out = Path(args.out) if args.out else None
-    for path in (out, out.with_name(out.name + ".part.npz") if out else None, Path(args.usd) if args.usd else None):
-        if path is not None and path.exists():
-            path.unlink()
-
-
 def main(argv: Optional[list[str]] = None) -> int:
     signal.signal(signal.SIGTERM, _raise_cancelled)
+    signal.signal(signal.SIGINT, _raise_cancelled)
     try:
         args = build_parser().parse_args(argv)
     except _ArgumentError as e:
