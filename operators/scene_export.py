@@ -47,7 +47,8 @@ def fingerprint(scene) -> str:
     for rig in baked_rigs(scene):
         h.update(repr((rig.name, rig.trace_pace.source, rig.parent is not None, len(rig.constraints),
                        sum(len(pb.constraints) for pb in rig.pose.bones), [b.name for b in rig.data.bones])).encode())
-        h.update(np.array(rig.matrix_world, dtype=np.float64).tobytes())
+        # matrix_basis too: a moved rig's matrix_world changes only once the depsgraph has evaluated it
+        h.update(np.array(rig.matrix_world, dtype=np.float64).tobytes() + np.array(rig.matrix_basis).tobytes())
         heads = np.empty(len(rig.data.bones) * 3, dtype=np.float32)
         rig.data.bones.foreach_get("head_local", heads)
         h.update(heads.tobytes())

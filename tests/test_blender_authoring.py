@@ -206,6 +206,26 @@ assert {"crowd.plan", "crowd.animate", "crowd.export_usd", "crowd.add_agent", "c
         "crowd.add_waypoint", "crowd.remove_waypoint", "crowd.move_waypoint", "crowd.make_group",
         "crowd.dissolve_group", "crowd.select_group", "crowd.apply_result", "crowd.clear"} <= ops
 assert ("prop", "time") in log and any(x[0] == "progress" for x in log)
+
+# An out-of-date bake: the main panel says so and offers both ways out.
+bpy.context.window_manager.trace_pace_job.running = False
+scene.trace_pace.bake_state = 'STALE'
+stale_log = []
+sidebar.CROWD_PT_main.draw(types.SimpleNamespace(layout=Layout(stale_log)), bpy.context)
+assert ("label", "Baked crowd is out of date") in stale_log
+assert stale_log.count(("operator", "crowd.animate")) == 2 and stale_log.count(("operator", "crowd.clear")) == 2
+scene.trace_pace.bake_state = 'NONE'
+bpy.context.window_manager.trace_pace_job.running = True
+
+# File > Export > Crowd (USD), and the FileHandler that offers it as a collection exporter.
+from bl_ext.user_default.trace_pace.operators import result_io
+menu = bpy.types.TOPBAR_MT_file_export
+assert result_io.menu_export in menu._dyn_ui_initialize()
+menu_log = []
+result_io.menu_export(types.SimpleNamespace(layout=Layout(menu_log)), bpy.context)
+assert menu_log == [("operator", "crowd.export_usd")]
+fh = bpy.types.FileHandler.bl_rna_get_subclass_py("CROWD_FH_usd")
+assert fh.bl_export_operator == "crowd.export_usd" and ".usdc" in fh.bl_file_extensions.split(";")
 assert ("label", f"g: {a.name}, {b.name}") in log
 prefs = bpy.context.preferences.addons["bl_ext.user_default.trace_pace"].preferences
 preferences.CROWD_AddonPreferences.draw(types.SimpleNamespace(layout=Layout(log), bl_rna=prefs.bl_rna), bpy.context)

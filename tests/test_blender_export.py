@@ -179,6 +179,11 @@ assert len(bpy.data.armatures) == 2 and len(bpy.data.actions) == 2
 assert len([o for o in bpy.data.objects if o.trace_pace.role == 'BAKED']) == 4
 export("edited.usdc")
 
+# Moving a whole rig (no depsgraph update in between) is an edit too: exported where it is.
+rig_b.location.x += 2.0
+export("moved.usdc")
+rig_b.location.x -= 2.0
+
 # Deleting an agent takes its waypoints along.
 wp = crowd_objects.waypoints_of(a, scene)[0].name
 bpy.data.objects.remove(a)
@@ -217,3 +222,6 @@ print("OK")
     assert np.allclose(ea[1001][0], fa[1001][0], atol=1e-4) and np.allclose(ea[1045][0], fa[1045][0], atol=1e-4)
     eb, fb = _animation(edited_stage, edited["Hero"]), _animation(fast_stage, fast[b])
     assert all(np.allclose(eb[t][0], fb[t][0], atol=1e-4) for t in fb)
+    moved_stage, moved = _skeletons(tmp_path / "moved.usdc")
+    mb = _animation(moved_stage, moved["Hero"])
+    assert all(np.allclose(mb[t][0][0], fb[t][0][0] + [2.0, 0.0, 0.0], atol=1e-4) for t in fb)

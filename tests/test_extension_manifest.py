@@ -26,7 +26,10 @@ def props():
     return [hasattr(bpy.types.Scene, "trace_pace"), hasattr(bpy.types.Object, "trace_pace"),
             hasattr(bpy.types.WindowManager, "trace_pace_job")]
 
-handlers = len(bpy.app.handlers.depsgraph_update_post)
+KINDS = ("depsgraph_update_post", "save_pre", "save_post", "load_post")
+def count_handlers():
+    return {k: len(getattr(bpy.app.handlers, k)) for k in KINDS}
+handlers = count_handlers()
 assert module in bpy.context.preferences.addons and "CROWD_OT_animate" in ours() and all(props())
 assert bpy.ops.crowd.add_agent() == {'FINISHED'}  # it works once installed: the engine runs from the zip's copy
 agent = bpy.context.active_object
@@ -40,10 +43,12 @@ assert hasattr(prefs, "python_path")
 for _ in range(2):  # unregister / register twice leaves nothing behind
     bpy.ops.preferences.addon_disable(module=module)
     assert ours() == [] and not any(props()), (ours(), props())
-    assert len(bpy.app.handlers.depsgraph_update_post) == handlers - 1
+    # ours: list selection + orphan cleanup (depsgraph), results beside the .blend (save), load reset
+    assert count_handlers() == {k: n - {"depsgraph_update_post": 2}.get(k, 1) for k, n in handlers.items()}, \
+        (count_handlers(), handlers)
     bpy.ops.preferences.addon_enable(module=module)
     assert "CROWD_OT_animate" in ours() and all(props())
-    assert len(bpy.app.handlers.depsgraph_update_post) == handlers
+    assert count_handlers() == handlers
 bpy.ops.preferences.addon_disable(module=module)
 assert ours() == [] and module not in bpy.context.preferences.addons
 print("OK")
