@@ -274,10 +274,14 @@ def test_corrupt_result_files(tmp_path, damage):
             raw[k] ^= 0xFF
     elif damage == "empty":
         raw = b""
-    else:  # a forged header asking for a huge array
+    else:  # a forged header asking for a huge array, among the file's real members
+        with zipfile.ZipFile(path) as z:
+            members = {n: z.read(n) for n in z.namelist() if n != "plan_positions.npy"}
         with zipfile.ZipFile(path, "w") as z:
+            for name, data in members.items():
+                z.writestr(name, data)
             z.writestr("plan_positions.npy", b"\x93NUMPY\x01\x00v\x00{'descr': '<f8', 'fortran_order': False, "
-                       b"'shape': (100000, 100000, 2), }".ljust(118) + b"\n")
+                       b"'shape': (100000, 100000, 2), }".ljust(127) + b"\n")
         raw = path.read_bytes()
     path.write_bytes(bytes(raw))
     with pytest.raises(ResultError, match="r.npz"):
@@ -702,3 +706,26 @@ def test_worker_write_usd_is_atomic(tmp_path, monkeypatch):
         worker.write_usd(_FakeMotionResult(), target)
     assert target.read_bytes() == b"previous export"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["crowd.usda"]
+
+
+def test_heightfield_npz_forged_header_and_atomic_save(tmp_path):
+    from trace_pace_addon.terrain import Heightfield
+
+    hf = Heightfield((0.0, 0.0), 0.5, np.zeros((3, 3)))
+    path = tmp_path / "hf.npz"
+    hf.save(path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hf.npz"]
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("heights.npy", b"\x93NUMPY\x01\x00v\x00{'descr': '<f8', 'fortran_order': False, "
+                   b"'shape': (100000, 100000), }".ljust(127) + b"\n")
+    with pytest.raises(ResultError, match="heights"):
+        Heightfield.load(path)
+
+
+def test_cli_plot_written_atomically(tmp_path, capsys):
+    from trace_pace_addon.cli import main
+
+    plot = tmp_path / "p.png"
+    assert main(["plan", str(write_scene(tmp_path)), "--out", str(tmp_path / "r.npz"), "--plot", str(plot)]) == 0
+    assert plot.read_bytes()[:4] == b"\x89PNG"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png", "r.npz", "scene.json"]

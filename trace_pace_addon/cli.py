@@ -138,7 +138,8 @@ def _cmd_plan(args, motion: Optional[str]) -> int:
         print(f"wrote {args.usd}")
     if args.plot:
         from .plot import plot_scene
-        plot_scene(scene, result, args.plot)
+        with atomic_output(args.plot, "--plot") as tmp:  # the PNG renamed into place when complete
+            plot_scene(scene, result, tmp)
         print(f"wrote {args.plot}")
     return 0
 

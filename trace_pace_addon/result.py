@@ -511,7 +511,7 @@ class CrowdResult:
                        version=version, **planned, **parts)
 
 
-def _check_npz(path: Path) -> None:
+def _check_npz(path: Path, what: str = "CrowdResult") -> None:
     """Bound a result file before reading it: a zip of .npy members whose headers claim no more data than
     each member holds, MAX_RESULT_BYTES in all (no decompression or header bombs)."""
     import zipfile
@@ -535,4 +535,4 @@ def _check_npz(path: Path) -> None:
     except ResultError:
         raise
     except Exception as e:  # BadZipFile, zlib.error, ValueError of a bad header, OSError, ...
-        raise ResultError(f"{path}: not a readable CrowdResult .npz ({type(e).__name__})") from None
+        raise ResultError(f"{path}: not a readable {what} .npz ({type(e).__name__})") from None

@@ -22,7 +22,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 _TRIANGLE_BATCH_POINTS = 2_000_000  # candidate (triangle, vertex) pairs tested per vectorised pass
-MAX_GRID_POINTS = 50_000_000
+MAX_GRID_POINTS = 16_000_000  # = scene.MAX_TERRAIN_POINTS: a mesh's height grid
 MAX_GLTF_JSON_BYTES = 16 * 2**20
 
 
@@ -223,10 +223,15 @@ class Heightfield:
     # ------------------------------------------------------------ files
 
     def save(self, path: str | Path) -> None:
-        np.savez(path, origin=np.array(self.origin), cell=np.array(self.cell), heights=self.heights)
+        """Write an .npz atomically (a temporary file beside `path`, renamed when complete)."""
+        from .result import atomic_output
+        with atomic_output(path, "heightfield file") as tmp, open(tmp, "wb") as f:
+            np.savez(f, origin=np.array(self.origin), cell=np.array(self.cell), heights=self.heights)
 
     @classmethod
     def load(cls, path: str | Path) -> "Heightfield":
+        from .result import _check_npz
+        _check_npz(Path(path), "heightfield")  # headers against the data before anything is allocated
         with np.load(path, allow_pickle=False) as f:
             missing = {"origin", "cell", "heights"} - set(f.files)
             if missing:
