@@ -49,7 +49,7 @@ class SceneError(ValueError):
 
 class _HugeNumber:
     """A JSON number literal too long to be a sane value (kept as text; every number check refuses it)."""
-    MAX_DIGITS = 40
+    MAX_DIGITS = 100
 
     def __init__(self, text: str):
         self.digits = len(text)
