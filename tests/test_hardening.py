@@ -729,3 +729,35 @@ def test_cli_plot_written_atomically(tmp_path, capsys):
     assert main(["plan", str(write_scene(tmp_path)), "--out", str(tmp_path / "r.npz"), "--plot", str(plot)]) == 0
     assert plot.read_bytes()[:4] == b"\x89PNG"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png", "r.npz", "scene.json"]
+
+
+def test_cli_truncated_weights_are_one_line(tmp_path, capsys):
+    import shutil
+
+    from trace_pace_addon.cli import REPO_ROOT, main
+
+    bundled = REPO_ROOT / "assets" / "trace"
+    if not (bundled / "trace.pt").is_file():
+        pytest.skip("no bundled TRACE weights")
+    shutil.copy(bundled / "config.json", tmp_path / "config.json")
+    (tmp_path / "trace.pt").write_bytes((bundled / "trace.pt").read_bytes()[:1000])
+    out = tmp_path / "r.npz"
+    code = main(["plan", str(write_scene(tmp_path)), "--planner", "trace", "--weights", str(tmp_path / "trace.pt"),
+                 "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code in (1, 2) and "Traceback" not in err and err.strip().count("\n") == 0, err
+    assert not out.exists()
+
+
+def test_cli_allow_outside_files(tmp_path, capsys):
+    from trace_pace_addon.cli import main
+
+    (tmp_path / "s").mkdir()
+    np.save(tmp_path / "h.npy", np.zeros((3, 3)))
+    d = base()
+    d["terrain"] = {"heightfield": "../h.npy"}
+    scene = tmp_path / "s" / "scene.json"
+    scene.write_text(json.dumps(d))
+    assert main(["validate", str(scene)]) == 2
+    assert "--allow-outside-files" in capsys.readouterr().err
+    assert main(["validate", str(scene), "--allow-outside-files"]) == 0
