@@ -761,3 +761,25 @@ def test_cli_allow_outside_files(tmp_path, capsys):
     assert main(["validate", str(scene)]) == 2
     assert "--allow-outside-files" in capsys.readouterr().err
     assert main(["validate", str(scene), "--allow-outside-files"]) == 0
+
+
+def test_obj_materials_are_not_read(tmp_path, monkeypatch):
+    import builtins
+
+    from trace_pace_addon.terrain import Heightfield
+
+    (tmp_path / "s").mkdir()
+    (tmp_path / "secret.mtl").write_text("newmtl x\n")
+    (tmp_path / "s" / "t.obj").write_text("mtllib ../secret.mtl\nusemtl x\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    d = base()
+    d["terrain"] = {"mesh": "t.obj", "cell": 0.5}
+    scene = CrowdScene.from_dict(d, base_dir=tmp_path / "s")
+    opened = []
+    real_open = builtins.open
+
+    def spy(file, *a, **k):
+        opened.append(str(file))
+        return real_open(file, *a, **k)
+    monkeypatch.setattr(builtins, "open", spy)
+    Heightfield.from_terrain(scene.terrain)
+    assert not any("secret" in f for f in opened), opened

@@ -156,7 +156,9 @@ class Heightfield:
             import trimesh
 
             try:
-                mesh = trimesh.load(terrain.mesh, force="mesh")
+                # materials are never read: an OBJ's mtllib could name any file, and heights need none
+                extra = {"skip_materials": True} if Path(terrain.mesh).suffix.lower() == ".obj" else {}
+                mesh = trimesh.load(terrain.mesh, force="mesh", **extra)
             except Exception as e:  # trimesh raises many types for unreadable files; never quote their text
                 raise SceneError(f"terrain.mesh: cannot read {terrain.mesh!r} as a mesh ({type(e).__name__})") from None
             if not hasattr(mesh, "faces") or not hasattr(mesh, "vertices"):
