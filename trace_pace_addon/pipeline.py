@@ -5,6 +5,8 @@ optional stage fails with a message that says which one.
 """
 from __future__ import annotations
 
+import pickle
+import zipfile
 from pathlib import Path
 from typing import Optional
 
@@ -22,6 +24,16 @@ REPLAN_EVERY = 2.0
 
 class PipelineError(RuntimeError):
     """A stage could not run (missing weights, unknown planner); the message says what to do."""
+
+
+# what a damaged file raises (torch's weights-only unpickler and numpy's zip reader included)
+UNREADABLE = (OSError, EOFError, ValueError, KeyError, RuntimeError, TypeError, IndexError, zipfile.BadZipFile,
+              pickle.UnpicklingError)
+
+
+def unreadable_asset(what: str, path, error: Exception, restore: str) -> PipelineError:
+    """The one-line error for a bundled file that exists but cannot be read (truncated, bit-flipped, wrong keys)."""
+    return PipelineError(f"{what} {str(path)!r} cannot be read ({type(error).__name__}); {restore}")
 
 
 def make_planner(planner: str = "orca", planner_options: Optional[dict] = None, replanning: bool = False):

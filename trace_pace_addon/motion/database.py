@@ -95,6 +95,15 @@ def load_database(path=None) -> MotionDatabase:
     if not path.exists():
         raise FileNotFoundError(f"motion database {path} not found; build it with "
                                 "python -m trace_pace_addon.motion.database --mocap ../shared/mocap")
+    from ..pipeline import UNREADABLE, unreadable_asset
+    try:
+        return _read_database(path)
+    except UNREADABLE as e:
+        raise unreadable_asset("motion database", path, e, "restore it (git checkout assets/motion) or rebuild "
+                               "it with python -m trace_pace_addon motion build-db") from None
+
+
+def _read_database(path: Path) -> MotionDatabase:
     with np.load(path, allow_pickle=False) as data:
         quats = data["quats"].astype(np.float64)
         return MotionDatabase(

@@ -196,10 +196,15 @@ def export_policy(policy: ActorCritic, path: Path, extra: dict) -> None:
 
 
 def load_policy(path) -> tuple[ActorCritic, dict]:
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    cfg = data["policy"]
-    policy = ActorCritic(cfg["obs_size"], cfg["act_size"], cfg["hidden"])
-    policy.load_state_dict(data["model"])
+    from ..pipeline import UNREADABLE, unreadable_asset
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        cfg = data["policy"]
+        policy = ActorCritic(cfg["obs_size"], cfg["act_size"], cfg["hidden"])
+        policy.load_state_dict(data["model"])
+    except UNREADABLE as e:
+        raise unreadable_asset("physics policy", path, e, "restore it (git checkout assets/pace) or pass --policy "
+                               "FILE") from None
     policy.eval()
     return policy, data
 

@@ -63,9 +63,14 @@ def _torch_heights(hf: Heightfield, xy: torch.Tensor) -> torch.Tensor:
 
 
 def load_value(path) -> TaskValue:
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    value = TaskValue(data["hidden"])
-    value.load_state_dict(data["model"])
+    from ..pipeline import UNREADABLE, unreadable_asset
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        value = TaskValue(data["hidden"])
+        value.load_state_dict(data["model"])
+    except UNREADABLE as e:
+        raise unreadable_asset("task value", path, e, "restore it (git checkout assets/pace) or make it with "
+                               "train pace-value") from None
     value.eval()
     return value
 

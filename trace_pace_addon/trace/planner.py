@@ -83,10 +83,15 @@ def load_model(weights: Optional[str | Path] = None) -> tuple[TraceModel, TraceC
 
 @functools.lru_cache(maxsize=2)
 def _load(path: str, mtime: float) -> tuple[TraceModel, TraceConfig]:
-    cfg = TraceConfig.from_json(Path(path).with_name("config.json"))
-    model = TraceModel(cfg.model, Normaliser.from_lists(cfg.norm_add, cfg.norm_div))
-    state = torch.load(path, weights_only=True)
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    from ..pipeline import UNREADABLE, unreadable_asset
+    try:
+        cfg = TraceConfig.from_json(Path(path).with_name("config.json"))
+        model = TraceModel(cfg.model, Normaliser.from_lists(cfg.norm_add, cfg.norm_div))
+        state = torch.load(path, weights_only=True)
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    except UNREADABLE as e:
+        raise unreadable_asset("TRACE weights (or the config.json beside them)", path, e,
+                               "restore them (git checkout assets/trace) or pass --weights FILE") from None
     return model.eval(), cfg
 
 
