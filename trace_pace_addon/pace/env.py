@@ -35,6 +35,7 @@ KEY_BODIES = tuple(JOINT_NAMES.index(n) for n in ("head", "left_wrist", "right_w
 ASSIST_KP, ASSIST_KD = 400.0, 40.0  # per kg: m/s^2 per metre, per m/s
 ASSIST_ROT_KP, ASSIST_ROT_KD = 300.0, 30.0  # N m per rad, per rad/s, for a 77 kg body
 GRAVITY = 9.81
+ASSIST_MAX_WEIGHTS = 2.0  # the assist force is capped at this many body weights
 _DEFAULT_SHAPE = BodyShape().to_array()
 _SHAPE_SCALE = np.array([0.15, 0.5, 0.05, 0.05, 0.05, 0.05, 0.05, 0.1, 0.05, 0.05], np.float32)
 
@@ -143,6 +144,13 @@ class Tracker:
         ang_world = quat_rotate(quat, angvel)
         ref_ang_world = quat_rotate(b.root_quat[c, f], b.root_angvel[c, f])
         torque = self.assist * (m / 77.0) * (ASSIST_ROT_KP * err + ASSIST_ROT_KD * (ref_ang_world - ang_world))
+        # Never more than twice the body's weight (and the matching torque): a body blocked by a wall while its
+        # reference walks on would otherwise be dragged through it by a force growing with the distance.
+        cap = ASSIST_MAX_WEIGHTS * m[:, 0] * GRAVITY
+        norm = np.linalg.norm(force, axis=1)
+        force *= np.minimum(1.0, cap / np.maximum(norm, 1e-9))[:, None]
+        torque_norm = np.linalg.norm(torque, axis=1)
+        torque *= np.minimum(1.0, cap * 0.3 / np.maximum(torque_norm, 1e-9))[:, None]
         w.data.xfrc_applied[w.bodies[:, 0], :3] = force
         w.data.xfrc_applied[w.bodies[:, 0], 3:] = torque
         return np.linalg.norm(force, axis=1)
