@@ -138,8 +138,10 @@ assert bpy.ops.crowd.animate() == {'FINISHED'}   # the scene changed: plans agai
 print("END")
 ''', tmp_path, timeout=180)
     first, second = out.split("-- animate 1")[1].split("-- animate 2")
-    assert "(the current plan, not planned again)" in first and "ORCA" not in first, first
-    assert "(the current plan, not planned again)" not in second and "ORCA" in second, second
+    # (progress lines are throttled by time, so the planner's own messages may or may not be printed: the
+    # operator's report says whether the plan was reused)
+    assert "(the current plan, not planned again)" in first, first
+    assert "(the current plan, not planned again)" not in second and "Animate: 2 agents" in second, second
 
 
 def test_export_follows_the_scene_edits_frames_and_fps(tmp_path):
