@@ -20,7 +20,8 @@ import numpy as np
 
 from ..motion.body import BodyShape
 from ..motion.skeleton import JOINT_NAMES, quat_conj, quat_mul, quat_rotate, quat_to_axis_angle, quat_to_matrix
-from .humanoid import NUM_HINGES, SUBSTEPS
+from ..motion.database import heading_of
+from .humanoid import NUM_HINGES, SUBSTEPS, pelvis_quaternion
 from .reference import ReferenceBank, make_bank, random_shapes
 from .terrains import TILE, training_terrain
 from .world import World, build_world
@@ -41,9 +42,8 @@ _SHAPE_SCALE = np.array([0.15, 0.5, 0.05, 0.05, 0.05, 0.05, 0.05, 0.1, 0.05, 0.0
 
 
 def heading_of_root(root_quat: np.ndarray) -> np.ndarray:
-    """Heading (radians from +X) of MuJoCo root quaternions: the rest pose faces -Y."""
-    fwd = quat_rotate(root_quat, np.array([0.0, -1.0, 0.0]))
-    return np.arctan2(fwd[..., 1], fwd[..., 0])
+    """Heading (radians from +X) of MuJoCo root quaternions."""
+    return heading_of(pelvis_quaternion(root_quat))
 
 
 def _heading_inverse(heading: np.ndarray) -> np.ndarray:
@@ -99,7 +99,7 @@ class Tracker:
         w.data.xfrc_applied[:] = 0.0
         mujoco.mj_forward(w.model, w.data)
 
-    def _state(self):
+    def state(self):
         w, d = self.world, self.world.data
         root = d.qpos[w.root_qpos[:, None] + np.arange(7)]
         vel = d.qvel[w.root_qvel[:, None] + np.arange(6)]
@@ -115,7 +115,7 @@ class Tracker:
         pelvis offset, its height, rotation and velocity, key bodies; then 10 shape values and the assist.
         """
         b = self.bank
-        pos, quat, hinges, vel, angvel, hinge_vel, bodies = self._state()
+        pos, quat, hinges, vel, angvel, hinge_vel, bodies = self.state()
         c, f = self.clip, np.minimum(self.frame + 1, b.frames - 1)
         inv = _heading_inverse(heading_of_root(quat))
         ground = self.world.heightfield.height_at(pos[:, :2])
@@ -162,7 +162,7 @@ class Tracker:
         d.ctrl[w.actuators] = b.hinges[c, f] + ACTION_SCALE * np.clip(actions, -4.0, 4.0)
         force_sum = np.zeros(w.size)
         for _ in range(SUBSTEPS):
-            pos, quat, _, vel, angvel, _, _ = self._state()
+            pos, quat, _, vel, angvel, _, _ = self.state()
             if self.assist > 0:
                 force_sum += self._apply_assist(c, f, pos, quat, vel, angvel)
             mujoco.mj_step(w.model, d)
@@ -176,7 +176,7 @@ class Tracker:
 
     def off_reference(self) -> np.ndarray:
         """(N,) pelvis further than TERMINATE_DISTANCE from the reference pelvis."""
-        pos = self._state()[0]
+        pos = self.state()[0]
         return np.linalg.norm(pos - self.bank.root_pos[self.clip, self.frame], axis=1) > TERMINATE_DISTANCE
 
 
@@ -241,7 +241,7 @@ class TrackingEnv(Tracker):
         + 0.1 pelvis rotation; each term is exp(-k * squared error).
         """
         b = self.bank
-        pos, quat, hinges, _, _, hinge_vel, bodies = self._state()
+        pos, quat, hinges, _, _, hinge_vel, bodies = self.state()
         c, f = self.clip, self.frame
         pose = np.sum(_wrap(hinges - b.hinges[c, f]) ** 2, axis=1)
         speed = np.sum((hinge_vel - b.hinge_vel[c, f]) ** 2, axis=1)

@@ -31,7 +31,7 @@ from ..motion.skeleton import quat_conj, quat_mul, quat_to_axis_angle
 from ..result import CrowdResult
 from ..scene import CrowdScene
 from ..terrain import Heightfield
-from .follow import follow_plans
+from .follow import EVENT_KINDS, follow_plans
 from .reference import random_paths, random_shapes
 from .terrains import training_terrain
 from .world import Obstacle3D
@@ -143,6 +143,19 @@ def following_error(root: np.ndarray, fps: float, plan: np.ndarray, plan_dt: flo
     return float(np.linalg.norm(root[:, idx, :2] - plan, axis=-1).mean())
 
 
+def physics_measures(extras: dict, motion: dict, mocap: np.ndarray) -> dict:
+    """Fail rate and its parts, style measures and assist of one rollout, from its `physics_*` extras."""
+    touched = np.zeros(len(extras["physics_fell"]), bool)
+    contact = np.isin(extras["physics_event_kind"], [EVENT_KINDS.index("hit_obstacle"), EVENT_KINDS.index("hit_agent")])
+    touched[extras["physics_event_agent"][contact]] = True
+    fell, lost = extras["physics_fell"], extras["physics_lost"]
+    skating, joint = style_measures(motion, motion["foot_contacts"], mocap)
+    return {"fail": float(np.mean(fell | lost | touched)), "fell": float(np.mean(fell)), "lost": float(np.mean(lost)),
+            "touched": float(np.mean(touched)), "skating": skating, "joint_speed": joint,
+            "assist_mean": float(np.mean(extras["physics_assist_force_mean"])),
+            "assist_max": float(np.max(extras["physics_assist_force_max"]))}
+
+
 def run(options: PacerEvalOptions, progress=print) -> list[dict]:
     mocap = mocap_joint_speeds()
     rows: dict[tuple, list[dict]] = {}
@@ -157,17 +170,9 @@ def run(options: PacerEvalOptions, progress=print) -> list[dict]:
                 planned = time.perf_counter() - start
                 out = follow_plans(pos, head, 0.1, shapes, setting.heightfield, setting.obstacles, fps=30,
                                    seed=s, policy_path=options.policy)
-                touched = np.zeros(options.agents, bool)
-                for e in out["events"]:
-                    if e["kind"] in ("hit_agent", "hit_obstacle"):
-                        touched[e["agent"]] = True
-                skating, joint = style_measures(out, out["foot_contacts"], mocap)
                 rows.setdefault((kind, plan_kind, "physics"), []).append({
-                    "fail": float(np.mean(out["fell"] | out["lost"] | touched)), "fell": float(np.mean(out["fell"])),
-                    "lost": float(np.mean(out["lost"])), "touched": float(np.mean(touched)),
-                    "follow": following_error(out["root_positions"], 30.0, pos), "skating": skating,
-                    "joint_speed": joint, "assist_mean": float(out["assist_force_mean"].mean()),
-                    "assist_max": float(out["assist_force_max"].max()), "plan_s": planned,
+                    **physics_measures(out["extras"], out, mocap),
+                    "follow": following_error(out["root_positions"], 30.0, pos), "plan_s": planned,
                     "physics_s": float(out["timings"]["physics"])})
                 if plan_kind == "orca":
                     kin = animate(pos, head, 0.1, shapes, height_at=setting.heightfield.height_at
@@ -240,18 +245,11 @@ def run_system(options: PacerEvalOptions, value_path=None, progress=print) -> li
                         planner_options["value_fn"] = ValueGuidance(value_path, setting.heightfield)
                     result = pipeline.run_pipeline(scene, "orca" if row == "orca" else "trace", "physics",
                                                    planner_options=planner_options or None, policy=options.policy)
-                x = result.extras
-                touched = np.zeros(options.agents, bool)
-                touched[x["physics_event_agent"][np.isin(x["physics_event_kind"], (2, 3))]] = True
-                skating, joint = style_measures(result.motion, result.motion["foot_contacts"], mocap)
                 rows.setdefault((kind, row, "physics"), []).append({
-                    "fail": float(np.mean(x["physics_fell"] | x["physics_lost"] | touched)),
-                    "fell": float(np.mean(x["physics_fell"])), "lost": float(np.mean(x["physics_lost"])),
-                    "touched": float(np.mean(touched)), "follow": float(np.mean(x["physics_reference_error"])),
+                    **physics_measures(result.extras, result.motion, mocap),
+                    "follow": float(np.mean(result.extras["physics_reference_error"])),
                     "waypoint": float(np.linalg.norm(result.plan_positions[:, -1] - goals, axis=1).mean()),
-                    "skating": skating, "joint_speed": joint,
-                    "assist_mean": float(np.mean(x["physics_assist_force_mean"])),
-                    "assist_max": float(np.max(x["physics_assist_force_max"])), "seconds": time.perf_counter() - start})
+                    "seconds": time.perf_counter() - start})
                 progress(f"{kind} scene {s + 1}/{options.scenes}, {row}: fail {rows[(kind, row, 'physics')][-1]['fail']:.2f}")
     return [{"setting": k[0], "plans": k[1], "motion": k[2],
              **{m: float(np.nanmean([r[m] for r in v])) for m in v[0]}} for k, v in rows.items()]

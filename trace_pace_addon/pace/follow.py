@@ -117,18 +117,20 @@ class PhysicsSim:
 
     def pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pelvis positions (N, 3), skeleton joint quaternions (N, 24, 4), MuJoCo root quaternions (N, 4)."""
-        pos, root_q, hinges = self.tracker._state()[:3]
+        pos, root_q, hinges = self.tracker.state()[:3]
         quats = np.concatenate([pelvis_quaternion(root_q)[:, None], hinge_quaternions(hinges)], axis=1)
         return pos.copy(), quats, root_q.copy()
 
     def run(self, frames: int, progress: Optional[Progress] = None) -> dict:
-        """Simulate `frames` control steps; returns per-frame pelvis (N, F, 3), quaternions (N, F, 24, 4),
-        MuJoCo root quaternions and foot contacts (N, F, 4), frames at now + 1/30 ... now + F/30."""
+        """Simulate `frames` control steps; returns per-frame pelvis (N, F + 1, 3), quaternions (N, F + 1, 24, 4),
+        MuJoCo root quaternions and foot contacts (N, F + 1, 4) at now, now + 1/30 ... now + F/30 (the
+        contacts of frame 0 are those of frame 1: none are measured before a step)."""
         progress = ensure(progress)
         tr, n = self.tracker, len(self.shapes)
-        root, quats = np.zeros((n, frames, 3)), np.zeros((n, frames, 24, 4))
-        root_q, feet = np.zeros((n, frames, 4)), np.zeros((n, frames, 4), bool)
-        for f in range(frames):
+        root, quats = np.zeros((n, frames + 1, 3)), np.zeros((n, frames + 1, 24, 4))
+        root_q, feet = np.zeros((n, frames + 1, 4)), np.zeros((n, frames + 1, 4), bool)
+        root[:, 0], quats[:, 0], root_q[:, 0] = self.pose()
+        for f in range(1, frames + 1):
             with torch.no_grad():
                 action = self.policy.act(torch.from_numpy(tr.observe()), deterministic=True).numpy()
             tr.advance(action)
@@ -136,8 +138,9 @@ class PhysicsSim:
             self.time += 1.0 / CONTROL_HZ
             self._account(tr, root[:, f])
             feet[:, f] = self._last_contacts.feet
-            if f % 15 == 0:
-                progress.report(f / frames, f"physics {self.time:.1f} s")
+            if f % 15 == 1:
+                progress.report((f - 1) / frames, f"physics {self.time:.1f} s")
+        feet[:, 0] = feet[:, min(1, frames)]
         progress.report(1.0, f"physics {self.time:.1f} s")
         return {"root": root, "quats": quats, "root_quat": root_q, "feet": feet}
 
@@ -200,13 +203,9 @@ def follow_plans(plan_positions: np.ndarray, plan_headings: np.ndarray, plan_dt:
     reference = sim.reference_for(plan_positions, plan_headings, plan_dt, progress.sub(0.0, 0.15))
     sim.set_reference(reference)
     clock.append(time.perf_counter())
-    start_root, start_quats, _ = sim.pose()
-    frames = reference["root_positions"].shape[1]
-    out = sim.run(frames - 1, progress.sub(0.15, 0.95))
+    out = sim.run(reference["root_positions"].shape[1] - 1, progress.sub(0.15, 0.95))
     clock.append(time.perf_counter())
-    root = np.concatenate([start_root[:, None], out["root"]], 1)
-    quats = np.concatenate([start_quats[:, None], out["quats"]], 1)
-    feet = np.concatenate([out["feet"][:, :1], out["feet"]], 1)
+    root, quats, feet = out["root"], out["quats"], out["feet"]
     if fps != CONTROL_HZ:
         root, quats, picked = resample_motion(root, quats, CONTROL_HZ, fps)
         feet = feet[:, picked]
@@ -247,14 +246,10 @@ class PhysicsFollower:
         path = np.concatenate([state.positions[:, -1:], plan.positions], 1)
         heads = np.concatenate([state.headings[:, -1:], plan.headings], 1)
         sim.set_reference(sim.reference_for(path, heads, plan.dt, progress.sub(0.0, 0.1)))
-        start_root, start_quats, start_root_q = sim.pose()
         frames = int(round(seconds * CONTROL_HZ))
         out = sim.run(frames, progress.sub(0.1, 1.0))
         sim.reference = _tail(sim.reference, frames)  # what the next plan's reference blends from
-        root = np.concatenate([start_root[:, None], out["root"]], 1)
-        quats = np.concatenate([start_quats[:, None], out["quats"]], 1)
-        root_q = np.concatenate([start_root_q[:, None], out["root_quat"]], 1)
-        feet = np.concatenate([out["feet"][:, :1], out["feet"]], 1)
+        root, quats, root_q, feet = out["root"], out["quats"], out["root_quat"], out["feet"]
 
         step = int(round(plan.dt * CONTROL_HZ))
         idx = np.arange(step, frames + 1, step)

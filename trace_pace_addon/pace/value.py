@@ -104,7 +104,7 @@ class ValueGuidance:
 def _env_features(env: TrackingEnv) -> np.ndarray:
     """Features of every env's plan from its current frame, in its body's heading frame."""
     b = env.bank
-    pos, quat = env._state()[:2]
+    pos, quat = env.state()[:2]
     heading = heading_of_root(quat)
     t = env.frame / 30.0
     plan = b.plan_positions[env.clip]  # (N, T, 2), 10 Hz from the clip's start
