@@ -8,7 +8,7 @@ from trace_pace_addon.motion.database import load_database
 from trace_pace_addon.motion.skeleton import forward_kinematics, rest_quaternions
 from trace_pace_addon.pace.humanoid import (NUM_HINGES, hinge_angles, hinge_quaternions, joint_gains,
                                             pelvis_quaternion, root_quaternion, standalone_xml)
-from trace_pace_addon.pace.world import Obstacle3D, build_world
+from trace_pace_addon.pace.world import HIT_FORCE, Obstacle3D, build_world
 from trace_pace_addon.terrain import Heightfield
 
 EXTREMES = [BodyShape(), BodyShape(height=1.4, girth=0.8, gender=0.0), BodyShape(height=2.1, girth=1.3, gender=1.0),
@@ -115,3 +115,20 @@ def test_contacts_tell_falls_agents_and_feet_apart():
     apart = build_world(shapes[:2], positions=[[0.0, 0.0, 0.0], [0.3, 0.0, 0.0]], collide_agents=False)
     mujoco.mj_forward(apart.model, apart.data)
     assert not apart.contacts().agent.any()
+
+
+def test_a_graze_is_weighed_apart_from_a_hit():
+    # PACER ends an episode on contacts above 50 N: a hand resting 1 mm into a wall is a graze, 2 cm a hit.
+    probe = build_world([BodyShape()])
+    mujoco.mj_forward(probe.model, probe.data)
+    own = np.flatnonzero(probe.geom_owner == 0)
+    reach = float(np.max(probe.data.geom_xpos[own, 0] + probe.model.geom_size[own, 0]))
+    forces = []
+    for depth in (0.001, 0.02):
+        wall = Obstacle3D([(reach - depth, -2.0), (reach + 1, -2.0), (reach + 1, 2.0), (reach - depth, 2.0)], 2.0)
+        world = build_world([BodyShape()], obstacles=[wall])
+        mujoco.mj_forward(world.model, world.data)
+        c = world.contacts()
+        forces.append(float(c.obstacle_force[0]))
+        assert c.obstacle[0] == (forces[-1] > HIT_FORCE)
+    assert 0.0 < forces[0] < HIT_FORCE < forces[1]

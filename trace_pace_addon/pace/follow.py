@@ -17,7 +17,8 @@ Nothing is hidden: a humanoid that falls (a non-foot body on the ground, or its 
 reference's, which catches a body the assist holds up by the pelvis) gets a `fell` event with time
 and place and is simulated on as it lies; one whose pelvis is more than 0.5 m off its reference (blocked,
 pushed, stumbling) gets a `lost` event (PACER counts both as failures); contacts with obstacles and other
-humanoids are events too. Output has the kinematic stage's motion keys, so bake and USD work unchanged.
+humanoids are events too when they press harder than `world.HIT_FORCE` (50 N, PACER's threshold; the
+largest force of any touch, grazes included, is kept per agent). Output has the kinematic stage's motion keys, so bake and USD work unchanged.
 """
 from __future__ import annotations
 
@@ -93,6 +94,7 @@ class PhysicsSim:
         self.fell, self.lost = np.zeros(n, bool), np.zeros(n, bool)
         self._touching_obstacle, self._touching_agent = np.zeros(n, bool), np.zeros(n, bool)
         self.force_sum, self.force_max = np.zeros(n), np.zeros(n)
+        self.contact_force_max = np.zeros(n)  # graze or hit, obstacle or agent, newtons
         self.error_sum, self.frames_run = np.zeros(n), 0
         self.events: list[dict] = []
 
@@ -160,6 +162,8 @@ class PhysicsSim:
         self._touching_obstacle, self._touching_agent = contacts.obstacle, contacts.agent
         self.force_sum += tr.last_assist_force
         self.force_max = np.maximum(self.force_max, tr.last_assist_force)
+        self.contact_force_max = np.maximum.reduce([self.contact_force_max, contacts.obstacle_force,
+                                                    contacts.agent_force])
         self.error_sum += np.linalg.norm(pelvis - tr.bank.root_pos[tr.clip, tr.frame], axis=1)
         self.frames_run += 1
 
@@ -172,6 +176,7 @@ class PhysicsSim:
             "physics_assist_force_mean": (self.force_sum / frames).astype(np.float32),
             "physics_assist_force_max": self.force_max.astype(np.float32),
             "physics_reference_error": (self.error_sum / frames).astype(np.float32),
+            "physics_contact_force_max": self.contact_force_max.astype(np.float32),
             "physics_event_agent": np.array([e["agent"] for e in ev], np.int32),
             "physics_event_kind": np.array([EVENT_KINDS.index(e["kind"]) for e in ev], np.int8),
             "physics_event_time": np.array([e["time"] for e in ev], np.float32),

@@ -26,6 +26,7 @@ from .humanoid import FOOT_BODIES, NUM_HINGES, TIMESTEP, HumanoidSpec, humanoid_
 
 WORLD_BIT = 1
 TERRAIN, OBSTACLE = -1, -2  # geom_owner of static geoms
+HIT_FORCE = 50.0  # N: PACER's threshold for a contact that ends an episode; lighter touches are grazes
 _HUMANOID_BITS = 30
 _ALL_BITS = (1 << (_HUMANOID_BITS + 1)) - 1
 
@@ -70,35 +71,57 @@ class World:
     def contacts(self) -> "Contacts":
         """Who touches what this step (see `Contacts`)."""
         n = self.size
-        result = Contacts(np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool), np.zeros((n, 4), bool))
+        result = Contacts(np.zeros(n, bool), np.zeros(n), np.zeros(n), np.zeros((n, 4), bool))
         ncon = self.data.ncon
         if ncon == 0:
             return result
         geoms = self.data.contact.geom[:ncon]
         owner = self.geom_owner[geoms]
         joint = self.geom_joint[geoms]
+        force = self._normal_forces(owner)
         for side in (0, 1):
             mine = owner[:, side] >= 0
             other = owner[:, 1 - side]
             foot = np.isin(joint[:, side], FOOT_BODIES)
             on_ground = mine & (other == TERRAIN)
             result.fallen[owner[on_ground & ~foot, side]] = True
-            result.obstacle[owner[mine & (other == OBSTACLE), side]] = True
-            result.agent[owner[mine & (other >= 0) & (other != owner[:, side]), side]] = True
+            hit = mine & (other == OBSTACLE)
+            np.maximum.at(result.obstacle_force, owner[hit, side], force[hit])
+            met = mine & (other >= 0) & (other != owner[:, side])
+            np.maximum.at(result.agent_force, owner[met, side], force[met])
             for i, body in enumerate(FOOT_BODIES):
                 result.feet[owner[on_ground & (joint[:, side] == body), side], i] = True
         return result
 
+    def _normal_forces(self, owner: np.ndarray) -> np.ndarray:
+        """Normal force (N) of each contact between a humanoid and an obstacle or another humanoid; 0 for
+        contacts with the terrain, which `contacts` does not weigh."""
+        force = np.zeros(len(owner))
+        wrench = np.zeros(6)
+        for i in np.flatnonzero((owner.max(axis=1) >= 0) & (owner.min(axis=1) != TERRAIN)):
+            mujoco.mj_contactForce(self.model, self.data, int(i), wrench)
+            force[i] = abs(wrench[0])
+        return force
+
 
 @dataclass
 class Contacts:
-    """Per humanoid (N,): a non-foot body touches the terrain (a fall), it touches an obstacle, it touches
-    another humanoid; feet (N, 4): left ankle, right ankle, left toe, right toe on the terrain."""
+    """Per humanoid (N,): a non-foot body touches the terrain (a fall); the largest normal force (N) on it
+    from an obstacle and from other humanoids; feet (N, 4): left ankle, right ankle, left toe, right toe on
+    the terrain. `obstacle` and `agent` say whether that force exceeds `HIT_FORCE`."""
 
     fallen: np.ndarray
-    obstacle: np.ndarray
-    agent: np.ndarray
+    obstacle_force: np.ndarray
+    agent_force: np.ndarray
     feet: np.ndarray
+
+    @property
+    def obstacle(self) -> np.ndarray:
+        return self.obstacle_force > HIT_FORCE
+
+    @property
+    def agent(self) -> np.ndarray:
+        return self.agent_force > HIT_FORCE
 
 
 def _hfield_xml(hf: Heightfield) -> tuple[str, str, float]:
