@@ -36,6 +36,9 @@ def _add_planning_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="CrowdResult .npz to write")
     p.add_argument("--plot", help="also draw a top-down PNG of obstacles, plans and waypoints")
     p.add_argument("--seed", type=int, help="override the scene's seed")
+    p.add_argument("--from-result", help="with --only: an earlier result of this scene")
+    p.add_argument("--only", help="re-plan only these agents (ids, comma separated); the others keep their paths "
+                                  "(and motion) from --from-result and are avoided there")
     _add_files_arg(p)
     add_trace_options(p)
 
@@ -115,13 +118,22 @@ def _load_scene(path: str, seed: Optional[int], allow_outside_files: bool = Fals
 
 
 def _cmd_plan(args, motion: Optional[str]) -> int:
-    from .pipeline import run_pipeline, write_usd
+    from .pipeline import PipelineError, run_pipeline, write_usd
     from .result import atomic_output
     from .worker import check_outputs
     check_outputs(argparse.Namespace(out=args.out, usd=getattr(args, "usd", None)))  # before any work
     scene = _load_scene(args.scene, args.seed, args.allow_outside_files)
-    result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args),
-                          policy=getattr(args, "policy", None))
+    if bool(args.only) != bool(args.from_result):
+        raise PipelineError("--only and --from-result go together (re-plan some agents of an earlier result)")
+    if args.only:
+        from .locked import replan
+        from .result import CrowdResult
+        from .worker import parse_ids
+        result = replan(scene, CrowdResult.load(args.from_result), parse_ids(args.only), args.planner,
+                        motion or "none", _progress(), planner_options(args) or None)
+    else:
+        result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args),
+                              policy=getattr(args, "policy", None))
     out = Path(args.out)
     with atomic_output(out, "--out") as staged:  # --out last: a failed USD leaves both earlier files as they were
         result.save(staged, atomic=False)

@@ -272,6 +272,7 @@ class OrcaPlanner:
     """ORCA from the state's present to the end of the scene, or for `horizon` seconds when given (so that
     the loop replans it, e.g. from a physics follower's state)."""
     name = "orca"
+    locked = None  # locked.LockedPaths: agents the simulator drives along given paths (the others avoid them)
 
     def __init__(self, horizon: Optional[float] = None):
         self.horizon = horizon
@@ -308,6 +309,8 @@ class OrcaPlanner:
                 now = state.time + (f * substeps + s) / SIM_HZ
                 for i in range(n):
                     sim.setAgentPrefVelocity(i, steering.preferred_velocity(i, current[i], now))
+                if self.locked is not None:
+                    self.locked.steer_orca(sim, now, 1.0 / SIM_HZ)
                 sim.doStep()
                 current = np.array([sim.getAgentPosition(i) for i in range(n)])
             pos[:, f] = current

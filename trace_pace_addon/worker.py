@@ -2,7 +2,7 @@
 
     python -m trace_pace_addon.worker --scene SCENE.json --out RESULT.npz --planner orca|trace
         --motion none|kinematic|physics [--policy FILE] [--bodies] [--usd OUT.usdc [--instanced]]
-        [--plan-from PLAN.npz] [--samples N --seed S ...]
+        [--plan-from PLAN.npz [--only ID,ID]] [--samples N --seed S ...]
     python -m trace_pace_addon.worker --from-result IN.npz [--out RESULT.npz] [--bodies]
         [--usd OUT.usdc [--fps F] [--frame-start S]]
 
@@ -18,7 +18,9 @@ shared `bake_body_faces`, `bake_body_joint_indices` and `bake_body_joint_weights
 gets extras `physics_summary` (the engine's summary lines) and `physics_event_kinds` (the names that
 `physics_event_kind` indexes), so the add-on shows the outcome without importing the engine.
 `--plan-from` gives motion to the plans of an earlier result of the same scene instead of planning again
-(kinematic motion: the open loop). `--fps` resamples the motion written to USD to a scene's frame rate and
+(kinematic motion: the open loop); with `--only a,b` it re-plans (and animates, with --motion kinematic)
+only agents a and b, the others keeping their paths and motion from PLAN.npz and avoided there
+(`locked.replan`). `--fps` resamples the motion written to USD to a scene's frame rate and
 `--frame-start` numbers its frames from the scene's first frame, as the Blender bake does.
 """
 from __future__ import annotations
@@ -64,11 +66,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="USD: resample the motion to this frame rate")
     p.add_argument("--frame-start", type=int, default=0, help="USD: the time code of the motion's first frame")
     p.add_argument("--plan-from", help="with --scene: animate this result's plans (kinematic) instead of planning")
+    p.add_argument("--only", help="with --plan-from: re-plan (and animate) only these agents (ids, comma "
+                                  "separated); the others keep their paths and motion from that result")
     p.add_argument("--seed", type=int, help="override the scene's seed")
     p.add_argument("--allow-outside-files", action="store_true",
                    help="let the scene use files outside its own folder (terrain meshes, heightfields)")
     add_trace_options(p)
     return p
+
+
+def parse_ids(text: str) -> list[str]:
+    """Agent ids from "a,b , c" (empty items dropped)."""
+    return [part.strip() for part in text.split(",") if part.strip()]
 
 
 def emit(**message) -> None:
@@ -131,7 +140,13 @@ def run(args, progress: Progress) -> Path:
         if args.seed is not None:
             scene.seed = check_seed(args.seed, "--seed")
         share = 0.9 if (args.usd or args.bodies) else 1.0
-        if args.plan_from:
+        if args.only:
+            if not args.plan_from:
+                raise ValueError("--only needs --plan-from: the earlier result whose other agents keep their paths")
+            from .locked import replan
+            result = replan(scene, CrowdResult.load(args.plan_from), parse_ids(args.only), args.planner, args.motion,
+                            progress.sub(0.0, share), planner_options(args) or None)
+        elif args.plan_from:
             if args.motion != "kinematic":
                 raise ValueError("--plan-from: only kinematic motion follows a finished plan (physics replans)")
             from .pipeline import animate

@@ -293,6 +293,7 @@ class TracePlanner:
     value-function guidance). Each Plan's extras: the chosen sample per agent and every objective's loss
     per sample (`trace_chosen_sample` (N,), `trace_loss_<name>` (N, S))."""
     name = "trace"
+    locked = None  # locked.LockedPaths: agents kept on given paths; guidance and the choice see those paths
 
     def __init__(self, weights: Optional[str | Path] = None, options: Optional[dict] = None):
         options = dict(options or {})
@@ -318,8 +319,11 @@ class TracePlanner:
                                       memory.generator, self.value_fn, len(self.schedule.timesteps)) if guided else []
         stops = FinalStops(scene, reached, tracks.points[:, -1], tracks.headings[:, -1], dt)
         use_stops = scene.guidance.waypoints and guided
+        finalise = stops if use_stops else None
+        if self.locked is not None:
+            objectives, finalise = self.locked.pin_trace(state, horizon, objectives, finalise)
         result = sample(self.model, self.schedule, ctx, objectives, self.options, seed=scene.seed * 1000 + memory.plans,
-                        progress=progress, finalise=stops if use_stops else None)
+                        progress=progress, finalise=finalise)
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
