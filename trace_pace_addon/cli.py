@@ -99,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, helptext in (("data", "generate datasets and training-sample caches"),
                            ("train", "train a model (train trace --config FILE)"),
                            ("eval", "evaluate (eval trace --table orca|real, eval orca)"),
-                           ("motion", "motion database tools (motion build-db ...)")):
+                           ("motion", "motion database tools (motion build-db ...)"),
+                           ("assets", "check the bundled assets' checksums (assets --check | --update-checksums)")):
         p = sub.add_parser(name, help=helptext, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
     return parser
@@ -224,6 +225,9 @@ def _delegate(command: str, rest: list[str]) -> int:
             return 2
         from .motion.database import main
         return main(rest[1:]) or 0
+    if command == "assets":
+        from .assets_check import main
+        return main(rest)
     target, rest = (rest[0], rest[1:]) if rest else ("", [])
     if command == "train" and target == "trace":
         from .trace.train import main
@@ -256,7 +260,7 @@ def _user_errors() -> tuple:
     return (SceneError, ResultError, PipelineError, FileNotFoundError, NotADirectoryError, PermissionError)
 
 
-DELEGATED = ("data", "train", "eval", "motion")
+DELEGATED = ("data", "train", "eval", "motion", "assets")
 
 
 def main(argv: Optional[list[str]] = None) -> int:

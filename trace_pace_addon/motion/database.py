@@ -95,7 +95,9 @@ def load_database(path=None) -> MotionDatabase:
     if not path.exists():
         raise FileNotFoundError(f"motion database {path} not found; build it with "
                                 "python -m trace_pace_addon.motion.database --mocap ../shared/mocap")
+    from ..assets_check import verify_asset
     from ..pipeline import UNREADABLE, unreadable_asset
+    verify_asset(path)
     try:
         return _read_database(path)
     except UNREADABLE as e:

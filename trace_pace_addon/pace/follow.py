@@ -52,6 +52,8 @@ def load_tracker(path: Optional[str | Path] = None):
     if not path.is_file():
         raise FileNotFoundError(f"physics policy not found: {path} (train one with `python -m trace_pace_addon "
                                 f"train pace --config configs/pace_tracker.json --run runs/pace_tracker`)")
+    from ..assets_check import verify_asset
+    verify_asset(path)
     return load_policy(path)
 
 

@@ -378,6 +378,8 @@ def bundle(run_dir: Path, assets: Path) -> dict:
     export_policy(policy, assets / "tracker.pt", {**{k: v for k, v in data.items() if k not in ("model", "policy")},
                                                   "run_assist": float(calibration["level"])})
     plot_progress(assets / "train_log.csv", assets / "training_curves.png")
+    from ..assets_check import update_checksums
+    update_checksums(assets)  # the new tracker.pt and config.json pass verify_asset on load
     return summary
 
 

@@ -63,7 +63,9 @@ def _torch_heights(hf: Heightfield, xy: torch.Tensor) -> torch.Tensor:
 
 
 def load_value(path) -> TaskValue:
+    from ..assets_check import verify_asset
     from ..pipeline import UNREADABLE, unreadable_asset
+    verify_asset(path)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
         value = TaskValue(data["hidden"])

@@ -262,6 +262,8 @@ class Trainer:
              "ema_val_loss_per_dataset": next((p for s, p in self.val_parts if s == self.best_step), {}),
              "initialised_from": self.cfg.train.init_from, "minutes_trained": None if self.best_elapsed is None else round(self.best_elapsed / 60, 1),
              "training_caches": self.data.names}, indent=2))
+        from ..assets_check import update_checksums
+        update_checksums(d)  # an export into assets/ passes verify_asset on load
 
     def plot(self) -> None:
         import matplotlib
