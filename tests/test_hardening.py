@@ -731,6 +731,54 @@ def test_cli_plot_written_atomically(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.png", "r.npz", "scene.json"]
 
 
+def _failing_savefig(monkeypatch, folder):
+    """Figure.savefig that writes half a picture beside its target, then finds the disk full."""
+    from matplotlib.figure import Figure
+
+    def full_disk(self, fname, *a, **k):
+        assert os.path.dirname(fname) == str(folder) and str(fname).endswith(".png")
+        open(fname, "wb").write(b"\x89PNG half")
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(Figure, "savefig", full_disk)
+
+
+def test_pictures_are_written_atomically(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from trace_pace_addon.plot import plot_motion_preview, plot_scene
+
+    scene = CrowdScene.from_dict(base())
+    plan, preview = tmp_path / "plan.png", tmp_path / "preview.png"
+    plan.write_bytes(b"earlier plan")
+    preview.write_bytes(b"earlier preview")
+    motion = SimpleNamespace(motion={"joint_positions": np.random.default_rng(0).normal(size=(2, 5, 24, 3)), "fps": 30},
+                             extras={})
+    _failing_savefig(monkeypatch, tmp_path)
+    with pytest.raises(ResultError, match="picture .*plan.png.*No space left"):
+        plot_scene(scene, np.zeros((2, 3, 2)), plan)
+    with pytest.raises(ResultError, match="picture .*preview.png.*No space left"):
+        plot_motion_preview(scene, motion, preview)
+    assert plan.read_bytes() == b"earlier plan" and preview.read_bytes() == b"earlier preview"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.png", "preview.png"]
+    monkeypatch.undo()
+    assert plot_scene(scene, np.zeros((2, 3, 2)), plan) == plan and plan.read_bytes()[:4] == b"\x89PNG"
+    assert plot_motion_preview(scene, motion, preview) == preview and preview.read_bytes()[:4] == b"\x89PNG"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plan.png", "preview.png"]
+
+
+def test_demo_pictures_keep_earlier_ones_on_a_full_disk(tmp_path, monkeypatch, capsys):
+    from trace_pace_addon import pipeline
+    from trace_pace_addon.cli import main
+
+    monkeypatch.setattr(pipeline, "default_scene", lambda: CrowdScene.from_dict(base()))  # small and quick
+    (tmp_path / "plan.png").write_bytes(b"earlier demo")
+    _failing_savefig(monkeypatch, tmp_path)
+    assert main(["demo", "--out", str(tmp_path), "--planner", "orca", "--no-physics"]) == 2
+    assert "plan.png" in capsys.readouterr().err
+    assert (tmp_path / "plan.png").read_bytes() == b"earlier demo"
+    assert not [p.name for p in tmp_path.iterdir() if ".part" in p.name]
+
+
 def test_cli_truncated_weights_are_one_line(tmp_path, capsys):
     import shutil
 

@@ -47,11 +47,21 @@ def plot_scene(scene: CrowdScene, result_or_positions, out_png: str | Path, titl
     ax.set_ylabel("y (m)")
     ax.grid(alpha=0.3)
     ax.set_title(title or f"{len(scene.agents)} agents, {scene.duration:g} s" + (f", {planner}" if planner else ""))
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, bbox_inches="tight")
-    plt.close(fig)
-    return out_png
+    return _save(fig, out_png)
+
+
+def _save(fig, out_png: str | Path) -> Path:
+    """Write the figure to a temporary file beside `out_png`, renamed over it once complete: a kill or a full
+    disk leaves an earlier picture as it was (result.atomic_output)."""
+    import matplotlib.pyplot as plt
+
+    from .result import atomic_output
+    try:
+        with atomic_output(out_png, "picture") as tmp:
+            fig.savefig(tmp, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    return Path(out_png)
 
 
 def plot_motion_preview(scene: CrowdScene, result, out_png: str | Path, panels: int = 4) -> Path:
@@ -89,8 +99,4 @@ def plot_motion_preview(scene: CrowdScene, result, out_png: str | Path, panels: 
         ax.view_init(elev=25, azim=-60)
         ax.set_title(f"t = {f / float(result.motion['fps']):.1f} s")
         ax.set_axis_off()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png, bbox_inches="tight")
-    plt.close(fig)
-    return out_png
+    return _save(fig, out_png)
