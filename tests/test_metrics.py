@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from trace_pace_addon.maps import WorldRaster
-from trace_pace_addon.metrics import (agent_collision_rate, emd_1d, histogram, mean_abs_acceleration,
-                                      obstacle_collision_rate, realism_emd, realism_features, waypoint_error,
-                                      waypoint_error_at)
+from trace_pace_addon.metrics import (TOUCH_TOLERANCE, agent_collision_rate, emd_1d, histogram,
+                                      mean_abs_acceleration, obstacle_collision_rate, obstacle_disk_collision_rate,
+                                      realism_emd, realism_features, waypoint_error, waypoint_error_at)
 
 DT = 0.1
 
@@ -37,6 +37,50 @@ def test_obstacle_collision_rate_counts_frames_with_any_point_off():
     assert obstacle_collision_rate(pos, head, raster, 0.4, 0.4) == pytest.approx(3 / 10)
     still = np.zeros((2, 5, 2))
     assert obstacle_collision_rate(still, np.zeros((2, 5)), raster, 0.4, 0.4) == 0.0
+
+
+def test_touching_discs_are_not_a_collision_with_the_tolerance():
+    a = np.zeros((5, 2))
+    b = a + [0.795, 0.0]  # 0.4 m discs 5 mm into each other: touching at the data's precision
+    c = a + [0.78, 0.0] + [0.0, 10.0]
+    d = c - [0.78, 0.0]  # 2 cm overlap: a collision either way
+    pos = np.stack([a, b, c, d])
+    assert agent_collision_rate(pos, 0.4) == 1.0  # the old score counts the touching pair
+    assert agent_collision_rate(pos, 0.4, tolerance=TOUCH_TOLERANCE) == 0.5
+
+
+def test_obstacle_disk_rate_measures_the_radius_against_the_polygon():
+    box = np.array([[2.0, -1.0], [3.0, -1.0], [3.0, 1.0], [2.0, 1.0]])
+    xs = np.array([1.0, 1.595, 1.605, 1.62, 2.5, 3.39, 4.0])  # gaps to the box: 1, .405, .395, .38, inside, .39, 1
+    pos = np.stack([xs, np.zeros_like(xs)], axis=1)[None]
+    # with the 1 cm tolerance a disk of 0.4 m hits when the gap is under 0.39 m: 1.62 and inside
+    assert obstacle_disk_collision_rate(pos, 0.4, [box]) == pytest.approx(2 / 7)
+    assert obstacle_disk_collision_rate(pos, 0.4, [box], tolerance=0.0) == pytest.approx(4 / 7)
+    assert obstacle_disk_collision_rate(pos, [0.2], [box]) == pytest.approx(1 / 7)  # only inside
+    assert obstacle_disk_collision_rate(pos, 0.4, []) == 0.0
+    valid = np.zeros((1, 7), dtype=bool)
+    valid[0, :2] = True
+    assert obstacle_disk_collision_rate(pos, 0.4, [box], valid) == 0.0
+
+
+def test_orca_maps_ground_truth_has_no_disk_collisions():
+    """Scenes 900-919 of `data orca-maps --scenes 1000 --seed 0` (the first fifth of the test split, every frame):
+    RVO2 keeps 0.4 m disks apart and off the obstacles, so the paper's scoring gives 0; the old box does not."""
+    from trace_pace_addon.data.orca_gen import RADIUS, RASTER_BOUNDS, simulate_scene
+    from trace_pace_addon.maps import WorldRaster
+    box = disk = agents = 0.0
+    count = 0
+    for g in range(900, 920):
+        s = simulate_scene("maps", np.random.default_rng([0, g]))
+        p = s["positions"].astype(np.float32)  # as saved
+        obstacles = [o.astype(np.float32) for o in s["obstacles"]]
+        disk += obstacle_disk_collision_rate(p, RADIUS, obstacles)
+        agents += agent_collision_rate(p, RADIUS, tolerance=TOUCH_TOLERANCE)
+        raster = WorldRaster.from_polygons(s["obstacles"], [], RASTER_BOUNDS)
+        box += obstacle_collision_rate(p, s["headings"], raster, 2 * RADIUS, 2 * RADIUS)
+        count += bool(obstacles)
+    assert count >= 15 and disk == 0.0 and agents == 0.0
+    assert box > 0.0
 
 
 def test_waypoint_errors():

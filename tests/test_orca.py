@@ -107,7 +107,7 @@ def test_plot_scene_draws_a_png(tmp_path):
 
 def test_orca_maps_scene_becomes_a_valid_crowd_scene(tmp_path):
     from trace_pace_addon.data.orca_gen import generate, load_scenes
-    from trace_pace_addon.eval_orca import _maps_scene
+    from trace_pace_addon.evaluation.orca import _maps_scene
 
     scenes = [s for p in generate("maps", 4, 0, tmp_path) for s in load_scenes(p)]
     for s in scenes:

@@ -237,17 +237,10 @@ def _delegate(command: str, rest: list[str]) -> int:
     if command == "train" and target == "pace":
         from .pace.train import main
         return main(rest) or 0
-    if command == "eval" and target == "trace":
-        from .trace.evaluate import main
-        return main(rest) or 0
-    if command == "eval" and target in ("pacer", "system"):
-        from .pace.evaluate import main
-        return main(rest, system=target == "system") or 0
-    if command == "eval" and target == "orca":
-        from .eval_orca import main
-        return main(rest) or 0
-    print(f"usage: python -m trace_pace_addon {command} "
-          + ("trace|pace --config FILE | pace-value --out FILE" if command == "train" else "trace --table orca|real | orca | pacer | system"), file=sys.stderr)
+    if command == "eval":
+        from .evaluation.cli import main
+        return main(target, rest)
+    print("usage: python -m trace_pace_addon train trace|pace --config FILE | pace-value --out FILE", file=sys.stderr)
     return 2
 
 

@@ -1,4 +1,4 @@
-"""The metrics every evaluation shares, as TRACE's paper and official code define them (numpy only).
+"""The metrics every evaluation shares, as TRACE's paper and official code define them (numpy; shapely for polygons).
 
 Trajectories are `positions (N, T, 2)` in world metres sampled every `dt` seconds; headings (N, T) in
 radians (0 = +X, counter-clockwise). `valid (N, T)` masks, where accepted, mark frames that exist.
@@ -28,11 +28,16 @@ REALISM_RANGES = {"speed": (0.0, 2.0), "lon_acc": (-1.0, 1.0), "lat_acc": (-1.0,
 # ---------------------------------------------------------------- collisions
 
 
-def agent_collision_rate(positions: np.ndarray, radii, valid: Optional[np.ndarray] = None) -> float:
+TOUCH_TOLERANCE = 0.01  # m: discs this close count as touching, not colliding (ORCA's data touches at float32 precision)
+
+
+def agent_collision_rate(positions: np.ndarray, radii, valid: Optional[np.ndarray] = None,
+                         tolerance: float = 0.0) -> float:
     """Fraction of agents whose disk ever overlaps another agent's disk at the same time step.
 
-    Overlap means centre distance < r_i + r_j. `radii` is a number or (N,). With `valid`, only frames
-    where both agents exist count, and the fraction is over agents with at least one valid frame.
+    Overlap means centre distance < r_i + r_j - `tolerance` (the paper's scoring: TOUCH_TOLERANCE).
+    `radii` is a number or (N,). With `valid`, only frames where both agents exist count, and the
+    fraction is over agents with at least one valid frame.
     """
     p = np.asarray(positions, dtype=np.float64)
     n, t = p.shape[:2]
@@ -42,7 +47,7 @@ def agent_collision_rate(positions: np.ndarray, radii, valid: Optional[np.ndarra
     if not present.any():
         return float("nan")
     collided = np.zeros(n, dtype=bool)
-    threshold = r[:, None] + r[None, :]
+    threshold = r[:, None] + r[None, :] - tolerance
     off_diagonal = ~np.eye(n, dtype=bool)
     for k in range(t):  # one (N, N) distance matrix per frame keeps memory flat for long clips
         d = np.linalg.norm(p[:, None, k] - p[None, :, k], axis=-1)
@@ -51,11 +56,38 @@ def agent_collision_rate(positions: np.ndarray, radii, valid: Optional[np.ndarra
     return float(collided[present].mean())
 
 
+def obstacle_disk_collision_rate(positions: np.ndarray, radii, obstacles, valid: Optional[np.ndarray] = None,
+                                 tolerance: float = TOUCH_TOLERANCE) -> float:
+    """Fraction of (agent, frame) pairs whose disk overlaps an obstacle polygon (the paper's definition).
+
+    Overlap means the centre lies closer than radius - `tolerance` to the union of `obstacles`
+    ((V, 2) polygons, world metres), inside one included. No obstacles: 0.
+    """
+    import shapely
+    from shapely.geometry import Polygon
+    from shapely.ops import unary_union
+
+    p = np.asarray(positions, dtype=np.float64)
+    n, t = p.shape[:2]
+    if not len(obstacles):
+        hit = np.zeros((n, t), dtype=bool)
+    else:
+        blocked = unary_union([Polygon(np.asarray(o, dtype=np.float64)) for o in obstacles])
+        d = shapely.distance(blocked, shapely.points(p.reshape(-1, 2))).reshape(n, t)
+        r = np.broadcast_to(np.asarray(radii, dtype=np.float64), (n,))
+        hit = d < (r - tolerance)[:, None]
+    if valid is not None:
+        hit = hit[np.asarray(valid, dtype=bool)]
+    return float(hit.mean()) if hit.size else float("nan")
+
+
 def obstacle_collision_rate(positions: np.ndarray, headings: np.ndarray, raster, length: float,
                             width: float, valid: Optional[np.ndarray] = None) -> float:
-    """Fraction of (agent, frame) pairs whose 10 x 10 footprint points are not all walkable.
+    """Fraction of (agent, frame) pairs whose 10 x 10 footprint points are not all walkable (the old box score).
 
-    `raster` is a maps.WorldRaster; the footprint box is `length` along the heading by `width` across.
+    `raster` is a maps.WorldRaster; the footprint box is `length` along the heading by `width` across. The
+    box's corners reach 0.57 m from the centre of a 0.8 m agent, so ORCA's own collision-free data scores
+    about 0.1 here; obstacle_disk_collision_rate is the paper's definition.
     """
     from .maps import footprint_points
 

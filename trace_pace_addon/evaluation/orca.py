@@ -1,7 +1,5 @@
-"""The first results table: the ORCA baseline against ETH/UCY ground truth and on ORCA-Maps test scenes.
-
-`python -m trace_pace_addon eval orca [--orca-maps DIR] [--eth-ucy-root DIR] [--out FILE]` writes
-docs/results/orca_baseline.md.
+"""The first results table: the ORCA baseline against ETH/UCY ground truth and on ORCA-Maps test scenes
+(`python -m trace_pace_addon eval orca`; `evaluate` then `render`).
 
 1. ETH/UCY (the five leave-one-out test scenes): every WINDOW_STEP s, the pedestrians present for the
    whole next HORIZON s become CrowdScene agents at their ground-truth start (position, heading, mean
@@ -15,19 +13,15 @@ docs/results/orca_baseline.md.
 """
 from __future__ import annotations
 
-import argparse
-import sys
-import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
-from .progress import Progress, terminal_progress
+from ..metrics import TOUCH_TOLERANCE
+from ..progress import Progress
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_OUT = REPO_ROOT / "docs" / "results" / "orca_baseline.md"
-DEFAULT_ORCA_MAPS = REPO_ROOT / "cache" / "orca_maps"
 HORIZON = 8.0  # seconds between an ETH/UCY agent's start and its goal
 WINDOW_STEP = 10.0  # seconds between two ETH/UCY start times
 DT = 0.1
@@ -37,6 +31,12 @@ ORCA_EXTENT = 0.8
 EMD_KEYS = ("speed", "lon_acc", "lat_acc", "jerk")
 TEST_SCENES = {"eth": "biwi_eth", "hotel": "biwi_hotel", "univ": "students001+003", "zara1": "crowds_zara01",
                "zara2": "crowds_zara02"}
+
+
+@dataclass(frozen=True, kw_only=True)
+class OrcaBaselineOptions:
+    orca_maps: Path  # the ORCA-Maps folder with scenes_test.npz
+    eth_ucy_root: Optional[Path] = None  # ETH/UCY data folder (None: data.eth_ucy's default)
 
 
 def _windows(timeline: dict, frames: int, step: int):
@@ -51,7 +51,7 @@ def _windows(timeline: dict, frames: int, step: int):
 
 def _eth_window_scene(timeline: dict, start: int, agents: np.ndarray, frames: int):
     """A CrowdScene for one ETH/UCY window, and the indices (into `agents`) that were planned."""
-    from .scene import CrowdScene
+    from ..scene import CrowdScene
 
     pos = timeline["positions"][agents, start:start + frames]
     keep: list[int] = []
@@ -73,22 +73,23 @@ def _eth_window_scene(timeline: dict, start: int, agents: np.ndarray, frames: in
 
 
 def _emd_row(pred: list[np.ndarray], gt: list[np.ndarray]) -> dict:
-    from .metrics import realism_emd
+    from ..metrics import realism_emd
     return realism_emd(np.concatenate(pred), np.concatenate(gt), DT)
 
 
 def eval_eth_ucy(root: Optional[str | Path], progress: Progress) -> list[dict]:
-    from .data.eth_ucy import HELD_OUT, leave_one_out_split
-    from .data.samples import eth_ucy_timelines
-    from .metrics import agent_collision_rate
-    from .orca import plan_orca
+    from ..data.eth_ucy import HELD_OUT, leave_one_out_split
+    from ..data.samples import eth_ucy_timelines
+    from ..metrics import agent_collision_rate
+    from ..orca import plan_orca
 
     frames = int(round(HORIZON / DT)) + 1
     step = int(round(WINDOW_STEP / DT))
     rows = []
     for h, held_out in enumerate(HELD_OUT):
         train, _, test = leave_one_out_split(root, held_out)
-        pred, gt, coll_pred, coll_gt, counts = [], [], [], [], []
+        pred, gt, counts = [], [], []
+        coll = {k: [] for k in ("orca", "gt", "orca_disk", "gt_disk")}
         windows = [(t, s, a) for t in eth_ucy_timelines(test) for s, a in _windows(t, frames, step)]
         for w, (timeline, start, agents) in enumerate(windows):
             scene, keep = _eth_window_scene(timeline, start, agents, frames)
@@ -97,15 +98,16 @@ def eval_eth_ucy(root: Optional[str | Path], progress: Progress) -> list[dict]:
             pred.append(positions)
             gt.append(truth)
             radii = scene.radii()
-            coll_pred.append(agent_collision_rate(positions, radii) * len(keep))
-            coll_gt.append(agent_collision_rate(truth, radii) * len(keep))
+            for key, p in (("orca", positions), ("gt", truth)):
+                coll[key].append(agent_collision_rate(p, radii) * len(keep))
+                coll[f"{key}_disk"].append(agent_collision_rate(p, radii, tolerance=TOUCH_TOLERANCE) * len(keep))
             counts.append(len(keep))
             progress.report((h + (w + 1) / len(windows)) / len(HELD_OUT), f"ETH/UCY {held_out} window {w + 1}")
         train_gt = [t["positions"][a, s:s + frames] for t in eth_ucy_timelines(train)
                     for s, a in _windows(t, frames, frames - 1)]
         rows.append({"scene": held_out, "windows": len(windows), "agents": int(sum(counts)),
                      "orca": _emd_row(pred, gt), "train_gt": _emd_row(train_gt, gt),
-                     "coll_orca": sum(coll_pred) / sum(counts), "coll_gt": sum(coll_gt) / sum(counts)})
+                     **{f"coll_{k}": sum(v) / sum(counts) for k, v in coll.items()}})
     return rows
 
 
@@ -114,7 +116,7 @@ def _maps_scene(s: dict):
     from shapely.geometry import Point, Polygon
     from shapely.ops import unary_union
 
-    from .scene import CrowdScene
+    from ..scene import CrowdScene
 
     duration = (s["positions"].shape[1] - 1) * DT
     blocked = unary_union([Polygon(o) for o in s["obstacles"]]) if s["obstacles"] else None
@@ -137,17 +139,17 @@ def _maps_scene(s: dict):
 
 
 def eval_orca_maps(orca_maps: Path, progress: Progress) -> dict:
-    from .data.orca_gen import load_scenes
-    from .maps import WorldRaster
-    from .metrics import agent_collision_rate, obstacle_collision_rate
-    from .orca import plan_orca
+    from ..data.orca_gen import load_scenes
+    from ..maps import WorldRaster
+    from ..metrics import agent_collision_rate, obstacle_collision_rate, obstacle_disk_collision_rate
+    from ..orca import plan_orca
 
     path = Path(orca_maps) / "scenes_test.npz"
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: run `python -m trace_pace_addon data orca-maps "
                                 f"--scenes 1000 --seed 0 --out {orca_maps}` first")
     scenes = load_scenes(path)
-    sums = {k: 0.0 for k in ("agent_orca", "agent_gt", "obst_orca", "obst_gt")}
+    sums = {f"{k}_{who}": 0.0 for k in ("agent", "agent_disk", "obst", "obst_disk") for who in ("orca", "gt")}
     agents = frames = 0
     pred, gt = [], []
     for g, s in enumerate(scenes):
@@ -155,19 +157,24 @@ def eval_orca_maps(orca_maps: Path, progress: Progress) -> dict:
         positions, headings = plan_orca(scene)
         raster = WorldRaster.from_polygons(s["obstacles"], [], s["bounds"])
         n, t = positions.shape[:2]
-        sums["agent_orca"] += agent_collision_rate(positions, s["radii"]) * n
-        sums["agent_gt"] += agent_collision_rate(s["positions"], s["radii"]) * n
-        sums["obst_orca"] += obstacle_collision_rate(positions, headings, raster, ORCA_EXTENT, ORCA_EXTENT) * n * t
-        sums["obst_gt"] += obstacle_collision_rate(s["positions"], s["headings"], raster, ORCA_EXTENT,
-                                                   ORCA_EXTENT) * n * t
+        for who, p, h in (("orca", positions, headings), ("gt", s["positions"], s["headings"])):
+            sums[f"agent_{who}"] += agent_collision_rate(p, s["radii"]) * n
+            sums[f"agent_disk_{who}"] += agent_collision_rate(p, s["radii"], tolerance=TOUCH_TOLERANCE) * n
+            sums[f"obst_{who}"] += obstacle_collision_rate(p, h, raster, ORCA_EXTENT, ORCA_EXTENT) * n * t
+            sums[f"obst_disk_{who}"] += obstacle_disk_collision_rate(p, s["radii"], s["obstacles"]) * n * t
         agents += n
         frames += n * t
         pred.append(positions)
         gt.append(s["positions"])
         progress.report((g + 1) / len(scenes), f"ORCA-Maps test scene {g + 1}/{len(scenes)}")
     return {"scenes": len(scenes), "agents": agents, "emd": _emd_row(pred, gt),
-            "agent_orca": sums["agent_orca"] / agents, "agent_gt": sums["agent_gt"] / agents,
-            "obst_orca": sums["obst_orca"] / frames, "obst_gt": sums["obst_gt"] / frames}
+            **{k: v / (agents if k.startswith("agent") else frames) for k, v in sums.items()}}
+
+
+def evaluate(options: OrcaBaselineOptions, progress: Progress) -> tuple[list[dict], dict]:
+    """Both parts: the ETH/UCY rows and the ORCA-Maps scores."""
+    eth_rows = eval_eth_ucy(options.eth_ucy_root, progress.sub(0.0, 0.6))
+    return eth_rows, eval_orca_maps(Path(options.orca_maps), progress.sub(0.6, 1.0))
 
 
 def _fmt(emd: dict) -> str:
@@ -191,52 +198,40 @@ def render(eth_rows: list[dict], maps: dict, command: str, seconds: float) -> st
         f"{HORIZON:g} s (radius <= {ETH_RADIUS} m). Realism EMD of the planned {HORIZON:g} s trajectories against the",
         "ground truth of the same windows. `train GT` compares the split's training scenes' ground truth",
         "(8 s windows) with the test scene: the gap between two real datasets, for scale. Agent collision",
-        "rate: fraction of planned pedestrians whose disks ever overlap, for ORCA and for the ground truth.",
+        "rate: fraction of planned pedestrians whose disks ever overlap, for ORCA and for the ground truth;",
+        f"disk = the paper's scoring, with a {TOUCH_TOLERANCE * 100:g} cm tolerance for touching; old = no tolerance.",
         "",
-        "| test scene | windows | agents | trajectories | speed | lon acc | lat acc | jerk | mean | agent coll. (ORCA / GT) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| test scene | windows | agents | trajectories | speed | lon acc | lat acc | jerk | mean | "
+        "agent coll. disk (ORCA / GT) | agent coll. old (ORCA / GT) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in eth_rows:
         name = f"{r['scene']} ({TEST_SCENES[r['scene']]})"
         lines.append(f"| {name} | {r['windows']} | {r['agents']} | ORCA | {_fmt(r['orca'])} "
-                     f"| {r['coll_orca']:.3f} / {r['coll_gt']:.3f} |")
-        lines.append(f"| | | | train GT | {_fmt(r['train_gt'])} | |")
+                     f"| {r['coll_orca_disk']:.3f} / {r['coll_gt_disk']:.3f} | {r['coll_orca']:.3f} / {r['coll_gt']:.3f} |")
+        lines.append(f"| | | | train GT | {_fmt(r['train_gt'])} | | |")
     mean_orca = {k: np.mean([r["orca"][k] for r in eth_rows]) for k in EMD_KEYS}
     mean_train = {k: np.mean([r["train_gt"][k] for r in eth_rows]) for k in EMD_KEYS}
-    lines += [f"| **mean of 5** | | | ORCA | {_fmt(mean_orca)} | |",
-              f"| | | | train GT | {_fmt(mean_train)} | |", ""]
+    lines += [f"| **mean of 5** | | | ORCA | {_fmt(mean_orca)} | | |",
+              f"| | | | train GT | {_fmt(mean_train)} | | |", ""]
     lines += [
         "## 2. ORCA-Maps test split: replanned by the baseline",
         "",
         f"{maps['scenes']} test scenes ({maps['agents']} agents), each replanned from its initial state with the",
-        "generator's goals as waypoints (goal k timed when goal k+1 was drawn). Collision rates as in",
-        "metrics.py: agent = fraction of agents whose disks ever overlap; obstacle = fraction of frames",
-        f"with any of the 10 x 10 footprint points ({ORCA_EXTENT} m square) off the walkable raster. The ground-truth",
-        "row is the generator's own simulation (its square footprint can touch obstacles while the disk does not).",
+        "generator's goals as waypoints (goal k timed when goal k+1 was drawn). Collision rates as the paper",
+        "scores them (metrics.py, disk): agent = fraction of agents whose disks ever overlap; obstacle = fraction of",
+        "(agent, frame) pairs whose disk overlaps an obstacle polygon; both with a "
+        f"{TOUCH_TOLERANCE * 100:g} cm tolerance for touching.",
+        "Kept for one release (old): agent without the tolerance; obstacle = any of the 10 x 10 footprint points",
+        f"({ORCA_EXTENT} m square) off the walkable raster, which the collision-free ground truth fails by its corners.",
         "",
-        "| trajectories | agent coll. | obstacle coll. | speed | lon acc | lat acc | jerk | mean EMD |",
-        "|---|---|---|---|---|---|---|---|",
-        f"| ORCA baseline (replanned) | {maps['agent_orca']:.4f} | {maps['obst_orca']:.4f} | {_fmt(maps['emd'])} |",
-        f"| ground truth (generator) | {maps['agent_gt']:.4f} | {maps['obst_gt']:.4f} | 0 | 0 | 0 | 0 | 0 |",
+        "| trajectories | agent coll. (disk) | agent coll. (old) | obstacle coll. (disk) | obstacle coll. (box, old) "
+        "| speed | lon acc | lat acc | jerk | mean EMD |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *(f"| {name} | {maps[f'agent_disk_{who}']:.4f} | {maps[f'agent_{who}']:.4f} | {maps[f'obst_disk_{who}']:.4f} "
+          f"| {maps[f'obst_{who}']:.4f} | {emd} |"
+          for name, who, emd in (("ORCA baseline (replanned)", "orca", _fmt(maps["emd"])),
+                                 ("ground truth (generator)", "gt", "0 | 0 | 0 | 0 | 0"))),
         "",
     ]
     return "\n".join(lines)
-
-
-def main(argv: Optional[list[str]] = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m trace_pace_addon eval orca", description=__doc__.split("\n")[0])
-    parser.add_argument("--orca-maps", default=str(DEFAULT_ORCA_MAPS), help="ORCA-Maps folder with scenes_test.npz")
-    parser.add_argument("--eth-ucy-root", help="ETH/UCY data folder (default ../shared/data/eth_ucy)")
-    parser.add_argument("--out", default=str(DEFAULT_OUT), help="markdown file to write")
-    args = parser.parse_args(argv)
-    progress = terminal_progress()
-    started = time.monotonic()
-    eth_rows = eval_eth_ucy(args.eth_ucy_root, progress.sub(0.0, 0.6))
-    maps = eval_orca_maps(Path(args.orca_maps), progress.sub(0.6, 1.0))
-    command = "python -m trace_pace_addon eval orca" + "".join(
-        f" {a}" for a in (argv if argv is not None else sys.argv[1:]))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render(eth_rows, maps, command, time.monotonic() - started))
-    print(f"wrote {out}")
-    return 0
