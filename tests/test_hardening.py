@@ -831,3 +831,41 @@ def test_obj_materials_are_not_read(tmp_path, monkeypatch):
     monkeypatch.setattr(builtins, "open", spy)
     Heightfield.from_terrain(scene.terrain)
     assert not any("secret" in f for f in opened), opened
+
+
+def _file_size_limit(limit: int):
+    """A child's RLIMIT_FSIZE: its writes past `limit` bytes fail with EFBIG, like a full disk (Python ignores
+    SIGXFSZ)."""
+    import resource
+    return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+
+def test_a_full_disk_keeps_earlier_outputs_with_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    out, usd = tmp_path / "r.npz", tmp_path / "c.usdc"
+    cmd = [sys.executable, "-m", "trace_pace_addon", "animate", str(write_scene(tmp_path)), "--out", str(out),
+           "--usd", str(usd)]
+    subprocess.run(cmd, check=True, capture_output=True)
+    sizes, before = (out.stat().st_size, usd.stat().st_size), (out.read_bytes(), usd.read_bytes())
+    assert sizes[0] < sizes[1]
+    # the result, then the USD file (written after it), finds the disk full
+    for limit, what in ((sizes[0] // 2, "--out"), ((sizes[0] + sizes[1]) // 2, "USD file")):
+        run = subprocess.run(cmd, capture_output=True, text=True, preexec_fn=_file_size_limit(limit))
+        assert run.returncode == 2 and "Traceback" not in run.stderr and "Exception ignored" not in run.stderr
+        last = run.stderr.strip().splitlines()[-1]
+        assert last.startswith(f"error: {what} ") and "File too large" in last, last
+        assert (out.read_bytes(), usd.read_bytes()) == before
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["c.usdc", "r.npz", "scene.json"]
+
+
+def test_a_mesh_too_large_for_its_height_grid_names_the_field(tmp_path):
+    from trace_pace_addon.terrain import Heightfield
+
+    (tmp_path / "ground.obj").write_text("v 0 0 0\nv 99999 0 0\nv 0 99999 0\nf 1 2 3\n")
+    d = base()
+    d["terrain"] = {"mesh": "ground.obj"}
+    scene = CrowdScene.from_json(write_scene(tmp_path, d))
+    with pytest.raises(SceneError, match="terrain.mesh: .*ground.obj.* height grid .*MAX_TERRAIN_POINTS.*terrain.cell"):
+        Heightfield.from_terrain(scene.terrain)

@@ -6,6 +6,7 @@ optional stage fails with a message that says which one.
 from __future__ import annotations
 
 import pickle
+import re
 import zipfile
 from pathlib import Path
 from typing import Optional
@@ -157,14 +158,19 @@ def write_usd(result: CrowdResult, path: str | Path, instanced: bool = False,
               progress: Optional[Progress] = None) -> Path:
     """Write the crowd as UsdSkel, atomically: into a temporary file beside `path` (same suffix), renamed
     over `path` only once it is complete, so a failure or a kill leaves an earlier export as it was."""
-    from .result import atomic_output
+    from .result import OutputError, atomic_output
 
     if not result.has_motion:
         raise PipelineError("USD export needs motion: run with a motion stage (e.g. --motion kinematic)")
     path = check_usd_path(path)
     from .usd_writer import write_crowd_usd
+    from pxr import Tf
     with atomic_output(path, "USD file") as tmp:
-        write_crowd_usd(str(tmp), result.motion, result.agent_ids, instanced=instanced, progress=progress)
+        try:
+            write_crowd_usd(str(tmp), result.motion, result.agent_ids, instanced=instanced, progress=progress)
+        except Tf.ErrorException as e:  # USD's writer failing (a full disk): its first reason, not its C++ trace
+            reason = re.search(r" : '([^'\n]+)'", str(e))
+            raise OutputError(f"USD file {str(path)!r}: cannot write it ({reason.group(1) if reason else 'USD error'})") from None
     return path
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 import tempfile
 import unicodedata
+import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,6 +90,15 @@ def atomic_output(path: str | Path, what: str = "output") -> Iterator[Path]:
     except BaseException:
         _unlink_quietly(tmp)
         raise
+
+
+def _write_npz(path: Path, arrays: dict) -> None:
+    """np.savez_compressed's format, with the zip closed on failure too: numpy leaves it open when a write
+    fails (a full disk), and its __del__ then prints a traceback at exit."""
+    with open(path, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+        for key, value in arrays.items():
+            with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 def _unlink_quietly(path: Path) -> None:
@@ -442,12 +452,10 @@ class CrowdResult:
         for k, v in self.extras.items():
             arrays[f"extra_{k}"] = np.asarray(v)
         if not atomic:
-            with open(path, "wb") as f:
-                np.savez_compressed(f, **arrays)
+            _write_npz(path, arrays)
             return path
         with atomic_output(path, "result file") as tmp:  # never leave a half-written result behind
-            with open(tmp, "wb") as f:
-                np.savez_compressed(f, **arrays)
+            _write_npz(tmp, arrays)
         return path
 
     @classmethod

@@ -142,7 +142,8 @@ class Heightfield:
         cols = int(np.floor((hi[0] - lo[0]) / cell + 1e-9)) + 1
         rows = int(np.floor((hi[1] - lo[1]) / cell + 1e-9)) + 1
         if cols * rows > MAX_GRID_POINTS:
-            raise ValueError(f"mesh: a {cols} x {rows} grid at {cell} m cells is too large")
+            raise TerrainFileError(f"its {cols} x {rows} height grid at {cell:g} m cells is more than the supported "
+                                   f"{MAX_GRID_POINTS} points (MAX_TERRAIN_POINTS); give a larger terrain.cell")
         top = _highest_hits(vertices[faces], lo, cell, rows, cols)
         heights = np.where(np.isfinite(top), top, vertices[:, 2].min())
         return cls((lo[0], lo[1]), cell, heights)
@@ -168,7 +169,10 @@ class Heightfield:
                 mesh = trimesh.Trimesh(np.stack([v[:, 0], -v[:, 2], v[:, 1]], axis=1), mesh.faces, process=False)
             if len(mesh.faces) == 0:
                 raise SceneError(f"terrain.mesh: {terrain.mesh!r} has no triangles")
-            return cls.from_mesh(mesh, cell=terrain.cell)
+            try:
+                return cls.from_mesh(mesh, cell=terrain.cell)
+            except TerrainFileError as e:  # a run-time limit, reported like validation's
+                raise SceneError(f"terrain.mesh: {terrain.mesh!r}: {e}") from None
         if terrain.heightfield is not None:
             from .scene import MAX_TERRAIN_HEIGHT, MAX_TERRAIN_POINTS
 
