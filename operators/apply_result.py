@@ -77,12 +77,13 @@ def forget_bake(scene) -> None:
     physics_outcome.clear(scene)
 
 
-def apply_result(context, path: str, move: bool = False, stale_bake: str = 'KEEP') -> CrowdResult:
+def apply_result(context, path: str, move: bool = False, stale_bake: str = 'KEEP', only=None) -> CrowdResult:
     """Load and show/bake a result; it is kept with the .blend (moved there when `move`, else copied).
     Raises (before touching the scene) if the file is not usable.
 
     A result without motion (a Plan) leaves the baked crowd behind its plan: `stale_bake` 'KEEP' marks it
-    out of date, 'REMOVE' deletes it.
+    out of date, 'REMOVE' deletes it. With `only` (agent ids; a result whose other agents kept the baked
+    crowd's motion), only those agents' rigs are baked again.
     """
     result = CrowdResult.load(path)
     if result.has_motion and "bake_rest_joints" not in result.extras:
@@ -101,11 +102,13 @@ def apply_result(context, path: str, move: bool = False, stale_bake: str = 'KEEP
     settings.plan_uid = uid
     settings.plan_signature = ""  # the engine operators set it for plans they can reuse
     if result.has_motion:  # a new baked crowd: its physics outcome, or none (forgets the previous one)
-        bake.bake_crowd(context, bake_arrays(result))
+        # rigs edited by hand since the bake stay edited, so the export must keep sampling the scene
+        edited = only is not None and settings.bake_fingerprint != scene_export.fingerprint(scene)
+        bake.bake_crowd(context, bake_arrays(result), only)
         physics_outcome.apply(scene, result)
         settings.result_uid = uid
         settings.bake_state = 'CURRENT'
-        settings.bake_fingerprint = scene_export.fingerprint(scene)
+        settings.bake_fingerprint = "edited by hand" if edited else scene_export.fingerprint(scene)
     elif has_bake(scene):
         if stale_bake == 'REMOVE':
             crowd_objects.remove_role('BAKED')

@@ -68,23 +68,27 @@ def _template_mesh(faces, joint_indices, joint_weights, vertices) -> tuple:
     return ob, me
 
 
-def bake_crowd(context, data: dict) -> list:
+def bake_crowd(context, data: dict, only=None) -> list:
     """Replace the baked crowd with one rig + body per agent. `data` holds the arrays of `bake_arrays`.
+    With `only` (agent ids), only those agents' rigs and bodies are replaced; the others stay as they are
+    (with any hand edits).
 
     Returns the new armature objects.
     """
     scene = context.scene
-    crowd_objects.remove_role('BAKED')
+    crowd_objects.remove_role('BAKED', only)
     coll = crowd_objects.ensure_collection(scene, crowd_objects.CROWD_COLLECTION)
     crowd_objects.make_visible(context.view_layer, coll)
     ids = list(data["agent_ids"])
-    rest = np.asarray(data["rest_joints"], dtype=np.float64)
-    root, quats = resample(np.asarray(data["root_positions"], dtype=np.float64),
-                           np.asarray(data["joint_quaternions"], dtype=np.float64),
+    todo = [i for i, agent_id in enumerate(ids) if only is None or agent_id in only]
+    rest = np.asarray(data["rest_joints"], dtype=np.float64)[todo]
+    root, quats = resample(np.asarray(data["root_positions"], dtype=np.float64)[todo],
+                           np.asarray(data["joint_quaternions"], dtype=np.float64)[todo],
                            float(data["fps"]), scene_fps(scene))
     rigs = []
     shapes = data.get("body_shapes")
-    for i, agent_id in enumerate(ids):
+    for i in todo:
+        agent_id = ids[i]
         rig = bpy.data.objects.new(f"{agent_id} rig", bpy.data.armatures.new(f"{agent_id} rig"))
         rig.trace_pace.role = 'BAKED'
         rig.trace_pace.source = agent_id
@@ -98,8 +102,8 @@ def bake_crowd(context, data: dict) -> list:
     body_vertices = data.get("body_vertices")
     if body_vertices is not None:
         template, template_mesh = _template_mesh(data["body_faces"], data["body_joint_indices"],
-                                                 data["body_joint_weights"], body_vertices[0])
-        for rig, verts in zip(rigs, body_vertices):
+                                                 data["body_joint_weights"], body_vertices[todo[0]])
+        for rig, verts in zip(rigs, np.asarray(body_vertices)[todo]):
             me = template_mesh.copy()
             me.name = f"{rig.trace_pace.source} body"
             me.vertices.foreach_set("co", np.asarray(verts, dtype=np.float32).ravel())

@@ -26,9 +26,11 @@ def make_visible(view_layer: bpy.types.ViewLayer, coll: bpy.types.Collection) ->
     coll.hide_viewport = False
 
 
-def remove_role(role: str) -> int:
-    """Delete every object with this role and the data and actions only it used."""
-    obs = [ob for ob in bpy.data.objects if ob.trace_pace.role == role]
+def remove_role(role: str, sources=None) -> int:
+    """Delete every object with this role (of the agents `sources` only, when given) and the data and actions
+    only it used."""
+    obs = [ob for ob in bpy.data.objects if ob.trace_pace.role == role
+           and (sources is None or ob.trace_pace.source in sources)]
     doomed = set()
     for ob in obs:
         if ob.data is not None and ob.data.users <= 1:

@@ -11,10 +11,10 @@ import tempfile
 from pathlib import Path
 
 import bpy
-from bpy.props import EnumProperty
+from bpy.props import BoolProperty, EnumProperty
 
 from ..panels import preferences
-from . import apply_result, result_store, scene_from_blender, worker_client
+from . import apply_result, crowd_objects, result_store, scene_from_blender, worker_client
 from .scene_from_blender import BlenderSceneError
 from .worker_client import ADDON_DIR, WorkerError
 
@@ -68,13 +68,32 @@ def plan_signature(data: dict, folder: Path, planner_args: list) -> str:
     return h.hexdigest()
 
 
-class _EngineJob:
-    """A prepared run: its folder, worker arguments and the field -> object names for error reports."""
+def selected_agents(context) -> list:
+    """Names of the agents the artist selected: directly, or through a waypoint, plan curve or rig of theirs."""
+    chosen = set()
+    for ob in context.selected_objects:
+        tp = ob.trace_pace
+        if tp.role == 'AGENT':
+            chosen.add(ob.name)
+        elif tp.role == 'WAYPOINT' and tp.agent is not None:
+            chosen.add(tp.agent.name)
+        elif tp.role in ('PLAN', 'BAKED') and tp.source:
+            chosen.add(tp.source)
+    return [ob.name for ob in crowd_objects.agents(context.scene) if ob.name in chosen]
 
-    def __init__(self, context, with_motion: bool):
+
+class _EngineJob:
+    """A prepared run: its folder, worker arguments and the field -> object names for error reports.
+
+    `selected_only`: only the selected agents are planned (and animated); the others keep their paths from
+    the current plan (Plan) or the baked crowd (Animate, while the bake is current: their rigs are kept too)
+    and are avoided where they walk."""
+
+    def __init__(self, context, with_motion: bool, selected_only: bool = False):
         settings = context.scene.trace_pace
         self.folder = Path(tempfile.mkdtemp(prefix="trace_pace_job_"))
         self.reused_plan = False
+        self.only = self.rebake_only = None
         try:
             data, self.names = scene_from_blender.read_scene(context, self.folder)
             planner = ["--planner", settings.planner]
@@ -87,7 +106,9 @@ class _EngineJob:
             # The plan reused only where motion follows it as it is (physics replans from the bodies).
             self.reusable = not with_motion or settings.motion == 'kinematic'
             plan = result_store.path_of(settings.plan_uid)
-            if with_motion and self.reusable and plan is not None and settings.plan_signature == self.signature:
+            if selected_only:
+                args += self._lock_others(context, with_motion)
+            elif with_motion and self.reusable and plan is not None and settings.plan_signature == self.signature:
                 args += ["--plan-from", plan]
                 self.reused_plan = True
             if with_motion:
@@ -102,6 +123,23 @@ class _EngineJob:
         except Exception:
             self.discard()
             raise
+
+    def _lock_others(self, context, with_motion: bool) -> list:
+        settings = context.scene.trace_pace
+        self.only = selected_agents(context)
+        verb = "Animate Selected" if with_motion else "Re-plan Selected"
+        if not self.only:
+            raise WorkerError(f"{verb}: select the agents to plan again (or a waypoint, plan curve or rig of theirs)")
+        if with_motion and settings.motion == 'physics':
+            raise WorkerError(f"{verb} needs Motion: Kinematic (physics simulates every body together: Animate "
+                              "everyone)")
+        baked = with_motion and settings.bake_state == 'CURRENT'
+        earlier = result_store.path_of(settings.result_uid if baked else settings.plan_uid)
+        if earlier is None:
+            raise WorkerError(f"{verb}: there is no current plan to keep the other agents on: press Plan first")
+        if baked:  # the others' motion comes from the baked result: their rigs stay as they are
+            self.rebake_only = set(self.only)
+        return ["--plan-from", earlier] + [x for name in self.only for x in ("--only", name)]
 
     def error_message(self) -> str:
         return scene_from_blender.name_the_object(self.worker.error, self.names)
@@ -123,7 +161,7 @@ class _EngineOperator:
 
     def _start(self, context) -> bool:
         try:
-            self._job = _EngineJob(context, self.WITH_MOTION)
+            self._job = _EngineJob(context, self.WITH_MOTION, self.selected_only)
         except (BlenderSceneError, WorkerError) as e:
             self.report({'ERROR'}, str(e))
             return False
@@ -141,7 +179,8 @@ class _EngineOperator:
             settings = context.scene.trace_pace
             try:
                 result = apply_result.apply_result(context, str(job.folder / "result.npz"), move=True,
-                                                   stale_bake=getattr(self, "baked_crowd", 'KEEP'))
+                                                   stale_bake=getattr(self, "baked_crowd", 'KEEP'),
+                                                   only=job.rebake_only)
             except (ValueError, OSError) as e:
                 self.report({'ERROR'}, f"Could not apply the result: {e}")
                 return {'CANCELLED'}
@@ -149,6 +188,9 @@ class _EngineOperator:
                 settings.plan_signature = job.signature
             status = settings.physics_status
             text = f"{self.VERB}: {result.num_agents} agents"
+            if job.only:
+                kept = result.num_agents - len(job.only)
+                text = f"{self.VERB}: {', '.join(job.only)} planned again, {kept} other agent{'s' * (kept != 1)} kept"
             if job.reused_plan:
                 text += " (the current plan, not planned again)"
             if settings.bake_state == 'STALE':
@@ -166,7 +208,7 @@ class _EngineOperator:
         def log(fraction, message):  # background jobs have no status bar: a line per 10%
             if int(fraction * 10) > shown[0]:
                 shown[0] = int(fraction * 10)
-                print(f"{self.VERB} {fraction:4.0%} {message}", flush=True)
+                print(f"{self.VERB} {fraction:4.0%} {self._job.worker.described()}", flush=True)
 
         self._job.worker.wait(on_progress=log if bpy.app.background else None)
         return self._finish(context)
@@ -195,8 +237,8 @@ class _EngineOperator:
             return {'PASS_THROUGH'}
         if not worker.poll():
             state = context.window_manager.trace_pace_job
-            state.progress, state.message = worker.fraction, worker.message
-            context.workspace.status_text_set(f"{self.VERB} {worker.fraction:.0%}: {worker.message} (Esc to cancel)")
+            state.progress, state.message = worker.fraction, worker.described()
+            context.workspace.status_text_set(f"{self.VERB} {worker.fraction:.0%}: {state.message} (Esc to cancel)")
             for area in context.screen.areas:
                 if area.type == 'VIEW_3D':
                     area.tag_redraw()
@@ -215,6 +257,10 @@ class _EngineOperator:
         context.window_manager.trace_pace_job.running = False
 
 
+SELECTED_ONLY = BoolProperty(name="Selected Only", description="Plan (and animate) only the selected agents; the "
+                             "others keep their current paths (and baked motion) and are avoided where they walk")
+
+
 # No 'REGISTER': Repeat Last / Adjust Last Operation would run the engine through `execute`, synchronously,
 # freezing the interface; one undo step per run still comes from 'UNDO'.
 class CROWD_OT_plan(_EngineOperator, bpy.types.Operator):
@@ -226,6 +272,7 @@ class CROWD_OT_plan(_EngineOperator, bpy.types.Operator):
                               items=(('KEEP', "Keep, Marked Out of Date", "Keep the rigs; export refuses them until "
                                                                           "Animate follows the new plan"),
                                      ('REMOVE', "Remove", "Delete the baked rigs")), default='KEEP')
+    selected_only: SELECTED_ONLY
     WITH_MOTION = False
     VERB = "Plan"
 
@@ -235,6 +282,7 @@ class CROWD_OT_animate(_EngineOperator, bpy.types.Operator):
     bl_idname = "crowd.animate"
     bl_label = "Animate"
     bl_options = {'UNDO'}
+    selected_only: SELECTED_ONLY
     WITH_MOTION = True
     VERB = "Animate"
 

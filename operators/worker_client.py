@@ -85,6 +85,8 @@ class WorkerJob:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         self.fraction, self.message = 0.0, "starting"
+        self.eta = None  # seconds left, the engine's estimate (None until it can tell)
+        self.on_progress = None  # called with (fraction, message) on every progress line
         self.result = self.error = None
         self.cancelled = False
         self.done = False
@@ -111,6 +113,9 @@ class WorkerJob:
                 self._finish()
             elif "progress" in event:
                 self.fraction, self.message = float(event["progress"]), str(event.get("message", ""))
+                self.eta = float(event["eta"]) if isinstance(event.get("eta"), (int, float)) else None
+                if self.on_progress is not None:
+                    self.on_progress(self.fraction, self.message)
             elif "result" in event:
                 self.result = event["result"]
             elif "error" in event:
@@ -129,11 +134,17 @@ class WorkerJob:
         self._stderr.close()
         self.done = True
 
+    def described(self) -> str:
+        """The last message with the time left: "TRACE plan 2, 2.0 s: denoising step 3/10, about 12 s left"."""
+        from ..trace_pace_addon.progress import format_remaining  # here: the worker tests load this file alone
+        left = format_remaining(self.eta)
+        return self.message + (f", {left}" if left else "")
+
     def wait(self, on_progress=None) -> None:
-        """Block until the worker ends, calling on_progress(fraction, message) on every update."""
+        """Block until the worker ends, calling on_progress(fraction, message) on every progress line."""
+        self.on_progress = on_progress
         while not self.poll(timeout=0.5):
-            if on_progress is not None:
-                on_progress(self.fraction, self.message)
+            pass
 
     def cancel(self) -> None:
         """Stop the worker (SIGTERM; it removes its partial files) and wait for it."""

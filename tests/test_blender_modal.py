@@ -90,6 +90,7 @@ def stand_in(op_class):
     class StandIn(jobs._EngineOperator):
         WITH_MOTION = op_class.WITH_MOTION
         VERB = op_class.VERB
+        selected_only = False
 
         def __init__(self):
             self.reports = []
@@ -197,6 +198,7 @@ result, seen, passed = run_to_end(jobs.CROWD_OT_plan, op, ctx)
 assert result == {'FINISHED'}, op.reports
 assert passed, seen
 check_progress(op, ctx, seen)
+assert any(m.startswith("ORCA plan 1, 0.0 s: ORCA ") for _, m, _ in seen), seen  # which plan and stage run
 check_closed(op, ctx)
 assert op.reports == [({'INFO'}, f"Plan: {N} agents")], op.reports
 plans = sorted(o.name for o in bpy.data.collections["Crowd Plans"].objects)

@@ -154,7 +154,8 @@ def test_physics_motion_with_bodies_and_summary_and_missing_policy(tmp_path):
     scene = _scene(tmp_path, TWO, duration=2.0)
     code, lines = _worker("--scene", scene, "--out", "p.npz", "--motion", "physics", "--bodies", cwd=tmp_path)
     assert code == 0, lines
-    assert any(ln.get("message", "").startswith("physics ") for ln in lines), lines  # the stage's progress
+    # the stage's progress, naming the plan it follows
+    assert any(ln.get("message", "").startswith("following plan 1, 0.0 s: physics ") for ln in lines), lines
     result = CrowdResult.load(tmp_path / "p.npz")
     x = result.extras
     assert x["physics_fell"].shape == (2,) and x["bake_rest_joints"].shape == (2, 24, 3)

@@ -37,8 +37,8 @@ def _add_planning_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", help="also draw a top-down PNG of obstacles, plans and waypoints")
     p.add_argument("--seed", type=int, help="override the scene's seed")
     p.add_argument("--from-result", help="with --only: an earlier result of this scene")
-    p.add_argument("--only", help="re-plan only these agents (ids, comma separated); the others keep their paths "
-                                  "(and motion) from --from-result and are avoided there")
+    p.add_argument("--only", action="append", help="re-plan only these agents (ids, comma separated, or the option "
+                   "repeated); the others keep their paths (and motion) from --from-result and are avoided there")
     _add_files_arg(p)
     add_trace_options(p)
 
@@ -130,7 +130,7 @@ def _cmd_plan(args, motion: Optional[str]) -> int:
         from .locked import replan
         from .result import CrowdResult
         from .worker import parse_ids
-        result = replan(scene, CrowdResult.load(args.from_result), parse_ids(args.only), args.planner,
+        result = replan(scene, CrowdResult.load(args.from_result), parse_ids(args.only, scene.agent_ids), args.planner,
                         motion or "none", _progress(), planner_options(args) or None)
     else:
         result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args),

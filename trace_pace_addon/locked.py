@@ -165,7 +165,7 @@ def replan(scene: CrowdScene, earlier: CrowdResult, only: Sequence[str], planner
     result.plan_headings[m] = earlier.plan_headings[m]
     result.extras["locked_agents"] = m.copy()
     if motion == "kinematic":
-        result.motion = _animate_free(scene, result, earlier, m, progress.sub(plan_share, 1.0))
+        result.motion = _animate_free(scene, result, earlier, m, progress.sub(plan_share, 1.0, "kinematic motion: "))
     result.validate()
     progress.report(1.0, "re-planned " + ", ".join(a for a, lock in zip(scene.agent_ids, m) if not lock))
     return result

@@ -89,7 +89,9 @@ def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_ever
         # this step's share of the run's progress, split between planning and following
         lo, hi = state.steps / total, (state.steps + min(every, left)) / total
         mid = hi - (hi - lo) * follower.progress_share
-        plan = planner.plan(state, progress.sub(lo, mid))
+        # every message says which plan and stage it comes from ("TRACE plan 2, 2.0 s: denoising step 3/10")
+        stage = f"plan {len(starts) + 1}, {state.time:.1f} s: "
+        plan = planner.plan(state, progress.sub(lo, mid, f"{planner.name.upper()} {stage}"))
         if abs(plan.dt - state.dt) > 1e-9:
             raise ValueError(f"planner {planner.name}: plans at {plan.dt} s steps, the loop runs at {state.dt} s")
         # a plan that reaches the end of the scene is followed to the end (the TRACE planner always did)
@@ -98,7 +100,7 @@ def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_ever
         plan_positions.append(np.asarray(plan.positions))
         plan_headings.append(np.asarray(plan.headings))
         planned.append((plan_positions[-1][:, :keep], plan_headings[-1][:, :keep]))
-        segment = follower.follow(plan, state, keep * state.dt, progress.sub(mid, hi))
+        segment = follower.follow(plan, state, keep * state.dt, progress.sub(mid, hi, f"following {stage}"))
         if segment.positions.shape[1] != keep:
             raise ValueError(f"follower: asked for {keep} frames, executed {segment.positions.shape[1]}")
         state.advance(segment)

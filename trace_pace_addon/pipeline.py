@@ -142,7 +142,7 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
         return result
     plan_share = 0.6 if motion != "none" else 1.0
     result = plan(scene, planner, progress.sub(0.0, plan_share), planner_options)
-    result = animate(scene, result, motion, progress.sub(plan_share, 1.0), policy=policy)
+    result = animate(scene, result, motion, progress.sub(plan_share, 1.0, f"{motion} motion: "), policy=policy)
     progress.report(1.0, "done")
     return result
 

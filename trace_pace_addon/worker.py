@@ -6,7 +6,8 @@
     python -m trace_pace_addon.worker --from-result IN.npz [--out RESULT.npz] [--bodies]
         [--usd OUT.usdc [--fps F] [--frame-start S]]
 
-stdout carries one JSON object per line: {"progress": f, "message": m} while working, then
+stdout carries one JSON object per line: {"progress": f, "message": m[, "eta": seconds left]} while working
+(m names the plan and stage, e.g. "TRACE plan 2, 2.0 s: denoising step 3/10"), then
 {"result": path} (exit 0), {"error": message} (exit 1) or {"cancelled": true} (exit 2). SIGTERM and SIGINT
 cancel. Every output is written to a temporary file in its folder and renamed into place only when the
 whole run has succeeded, so a cancelled, killed or failed run leaves the files that were at --out and
@@ -37,7 +38,7 @@ from typing import Optional
 import numpy as np
 
 from .cli import add_trace_options, planner_options
-from .progress import Cancelled, Progress
+from .progress import Cancelled, Clock, Progress
 
 EXIT_OK, EXIT_FAILED, EXIT_CANCELLED = 0, 1, 2
 
@@ -66,8 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, help="USD: resample the motion to this frame rate")
     p.add_argument("--frame-start", type=int, default=0, help="USD: the time code of the motion's first frame")
     p.add_argument("--plan-from", help="with --scene: animate this result's plans (kinematic) instead of planning")
-    p.add_argument("--only", help="with --plan-from: re-plan (and animate) only these agents (ids, comma "
-                                  "separated); the others keep their paths and motion from that result")
+    p.add_argument("--only", action="append", help="with --plan-from: re-plan (and animate) only these agents "
+                   "(ids, comma separated, or the option repeated); the others keep their paths and motion from that result")
     p.add_argument("--seed", type=int, help="override the scene's seed")
     p.add_argument("--allow-outside-files", action="store_true",
                    help="let the scene use files outside its own folder (terrain meshes, heightfields)")
@@ -75,14 +76,29 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def parse_ids(text: str) -> list[str]:
-    """Agent ids from "a,b , c" (empty items dropped)."""
-    return [part.strip() for part in text.split(",") if part.strip()]
+def parse_ids(values: list[str], known: list[str]) -> list[str]:
+    """Agent ids from --only values: each an id of `known` as it is (a name may hold a comma), else a comma
+    separated list ("a,b , c"; empty items dropped)."""
+    out = []
+    for value in values:
+        out += [value] if value in known else [part.strip() for part in value.split(",") if part.strip()]
+    return out
 
 
 def emit(**message) -> None:
     sys.stdout.write(json.dumps(message) + "\n")
     sys.stdout.flush()
+
+
+def progress_lines(clock: Optional[Clock] = None):
+    """The progress callback: one {"progress", "message"} line per report, with "eta" (seconds left) once
+    the clock can tell."""
+    clock = clock or Clock()
+
+    def report(fraction: float, message: str) -> None:
+        left = clock.remaining(fraction)
+        emit(progress=round(fraction, 4), message=message, **({} if left is None else {"eta": round(left, 1)}))
+    return report
 
 
 def add_bodies(result) -> None:
@@ -144,7 +160,7 @@ def run(args, progress: Progress) -> Path:
             if not args.plan_from:
                 raise ValueError("--only needs --plan-from: the earlier result whose other agents keep their paths")
             from .locked import replan
-            result = replan(scene, CrowdResult.load(args.plan_from), parse_ids(args.only), args.planner, args.motion,
+            result = replan(scene, CrowdResult.load(args.plan_from), parse_ids(args.only, scene.agent_ids), args.planner, args.motion,
                             progress.sub(0.0, share), planner_options(args) or None)
         elif args.plan_from:
             if args.motion != "kinematic":
@@ -155,7 +171,8 @@ def run(args, progress: Progress) -> Path:
                 raise ValueError("--plan-from: the plan's agents are not the scene's")
             plan.motion, plan.extras = {}, {k: v for k, v in plan.extras.items() if not k.startswith(("bake_", "physics_"))}
             progress.report(0.0, "animating the current plan")
-            result = animate(scene, plan, args.motion, progress.sub(0.0, share), policy=args.policy)
+            result = animate(scene, plan, args.motion, progress.sub(0.0, share, f"{args.motion} motion: "),
+                             policy=args.policy)
         else:
             from .pipeline import run_pipeline
             result = run_pipeline(scene, args.planner, args.motion, progress.sub(0.0, share),
@@ -213,7 +230,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         emit(error=f"worker arguments: {e}")
         return EXIT_FAILED
     try:
-        out = run(args, Progress(lambda f, m: emit(progress=round(f, 4), message=m)))
+        out = run(args, Progress(progress_lines()))
     except (Cancelled, KeyboardInterrupt):
         emit(cancelled=True)
         return EXIT_CANCELLED
