@@ -1,4 +1,5 @@
-"""Action-space diffusion: cosine schedule, clipped unicycle rollout, normalisation, DDPM posterior.
+"""Action-space diffusion: cosine schedule, clipped unicycle rollout, normalisation, and the denoising
+steps of the samplers (DDPM posterior, DDIM with stochasticity eta, DPM-Solver++(2M)).
 
 Only the (acceleration, yaw rate) actions are diffused; states come from rolling them out from the
 agent's current speed, so every trajectory the model or guidance sees is dynamically feasible.
@@ -97,6 +98,7 @@ class Schedule:
         self.timesteps = np.unique(np.round(np.linspace(0, steps - 1, n)).astype(np.int64))  # ascending
         ac = full[self.timesteps]
         ac_prev = np.concatenate([[1.0], ac[:-1]])
+        self.alphas_cumprod, self.alphas_cumprod_prev = ac, ac_prev  # float64, per kept step
         betas = 1 - ac / ac_prev
         self.posterior_x0 = torch.tensor(betas * np.sqrt(ac_prev) / (1 - ac), dtype=torch.float32)
         self.posterior_xt = torch.tensor((1 - ac_prev) * np.sqrt(1 - betas) / (1 - ac), dtype=torch.float32)
@@ -120,6 +122,67 @@ class Schedule:
     def posterior(self, x0: torch.Tensor, x_t: torch.Tensor, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std of q(x_{prev} | x_t, x0) at position i of `timesteps`."""
         return self.posterior_x0[i] * x0 + self.posterior_xt[i] * x_t, self.posterior_std[i]
+
+
+SOLVERS = ("ddpm", "ddim", "dpm2m")
+
+
+class Stepper:
+    """One sampling chain's update x_t -> x_prev from the predicted clean actions x0, per position i of
+    `schedule.timesteps` (called from the noisiest step down to i = 0, which returns x0 itself).
+
+    - "ddpm": the respaced DDPM posterior q(x_prev | x_t, x0) (the reference's ancestral sampler);
+    - "ddim": DDIM (Song et al. 2021) with stochasticity `eta` (1 = the DDPM posterior, 0 = deterministic);
+    - "dpm2m": DPM-Solver++(2M) (Lu et al. 2022), second order from this and the previous x0; `eta` > 0
+      gives its SDE variant (eta = 1: the full noise of DPM-Solver++(2M) SDE).
+    The eps a step uses is the one x_t and the given x0 imply, so a guided x0 moves the step as the
+    reference's guided posterior does (x_t held fixed).
+    """
+
+    def __init__(self, schedule: "Schedule", solver: str = "ddpm", eta: float = 1.0):
+        if solver not in SOLVERS:
+            raise ValueError(f"solver: expected one of {', '.join(SOLVERS)}, got {solver!r}")
+        self.schedule, self.solver, self.eta = schedule, solver, float(eta)
+        self._last = None  # (x0, h) of the previous dpm2m step
+
+    def x0_coefficient(self, i: int) -> float:
+        """d x_prev / d x0 at fixed x_t (first order): how far a change of x0 moves this step's mean."""
+        ac, ac_prev = self.schedule.alphas_cumprod[i], self.schedule.alphas_cumprod_prev[i]
+        if self.solver == "ddpm":
+            return float(self.schedule.posterior_x0[i])
+        if self.solver == "ddim" or i == 0:
+            var = self._ddim_variance(i) if self.solver == "ddim" else 0.0
+            return float(math.sqrt(ac_prev) - math.sqrt(max(1 - ac_prev - var, 0.0)) * math.sqrt(ac / (1 - ac)))
+        return float(math.sqrt(ac_prev) * -math.expm1(-self._h(ac, ac_prev) * (1 + self.eta)))
+
+    def _ddim_variance(self, i: int) -> float:
+        ac, ac_prev = self.schedule.alphas_cumprod[i], self.schedule.alphas_cumprod_prev[i]
+        return self.eta ** 2 * (1 - ac_prev) / (1 - ac) * (1 - ac / ac_prev)
+
+    @staticmethod
+    def _h(ac: float, ac_prev: float) -> float:
+        """Step in lambda = log(alpha / sigma)."""
+        return 0.5 * (math.log(ac_prev / (1 - ac_prev)) - math.log(ac / (1 - ac)))
+
+    def step(self, x0: torch.Tensor, x_t: torch.Tensor, i: int) -> tuple[torch.Tensor, float]:
+        """Mean and std of x_prev."""
+        if self.solver == "ddpm":
+            mean, std = self.schedule.posterior(x0, x_t, i)
+            return mean, float(std)
+        ac, ac_prev = self.schedule.alphas_cumprod[i], self.schedule.alphas_cumprod_prev[i]
+        if self.solver == "ddim" or i == 0:  # the last step (alpha_prev = 1) returns x0 for every solver
+            var = self._ddim_variance(i) if self.solver == "ddim" and i > 0 else 0.0
+            eps = (x_t - math.sqrt(ac) * x0) / math.sqrt(1 - ac)
+            return math.sqrt(ac_prev) * x0 + math.sqrt(max(1 - ac_prev - var, 0.0)) * eps, math.sqrt(var)
+        h = self._h(ac, ac_prev)
+        d = x0
+        if self._last is not None:  # second order: extrapolate x0 along lambda from the previous step
+            d = x0 + (x0 - self._last[0]) * (h / (2 * self._last[1]))
+        self._last = (x0, h)
+        sig, sig_prev = math.sqrt(1 - ac), math.sqrt(1 - ac_prev)
+        # eta = 0: the ODE step; eta = 1: the SDE step (x_t kept with e^-2h, the rest fresh noise)
+        mean = sig_prev / sig * math.exp(-h * self.eta) * x_t - math.sqrt(ac_prev) * math.expm1(-h * (1 + self.eta)) * d
+        return mean, sig_prev * math.sqrt(-math.expm1(-2 * h * self.eta))
 
 
 def classifier_free(schedule: Schedule, x_t: torch.Tensor, x0_cond: torch.Tensor, x0_uncond: torch.Tensor,

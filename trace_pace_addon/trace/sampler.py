@@ -6,6 +6,7 @@ at the posterior mean), "filter" (no gradients, only the choice of sample), "non
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
@@ -14,13 +15,15 @@ import torch
 
 from ..progress import Progress, ensure
 from .dataset import NO_MAP_FILL
-from .diffusion import Schedule, classifier_free
+from .diffusion import SOLVERS, Schedule, Stepper, classifier_free
 from .guidance import Objective, Plans, evaluate, total_loss
 from .joint_selection import choose_jointly
 from .model import TraceModel
 
 MODES = ("clean", "noisy", "filter", "none")
 SELECTIONS = ("scene", "joint")
+NOISY_SCALES = ("x0", "variance", "none")
+CHUNKS = 4  # fixed blocks of the batch for the network passes: up to 4 threads, results independent of them
 SCENE_WIDE = ("agent_avoidance", "social_groups")  # losses that couple agents: one sample index per scene
 
 
@@ -36,8 +39,22 @@ class SamplerOptions:
     # with coupled losses: "scene" = one sample index for every agent (the reference); "joint" = start
     # there, then let each agent take its own sample while the scene's total loss falls (joint_selection)
     selection: str = "scene"
+    # the update between denoising steps (diffusion.Stepper): "ddpm" = respaced DDPM ancestral sampling
+    # (the reference), "ddim" (stochasticity eta; 1 = ddpm), "dpm2m" = DPM-Solver++(2M) (eta > 0: SDE)
+    solver: str = "ddpm"
+    eta: float = 1.0
+    # noisy guidance: the gradient at the mean times "x0" = the step's x0 coefficient (moves the mean as
+    # far as clean guidance would), "variance" = the step's variance (classifier guidance), "none" = unscaled
+    # (the released code; with the clean-guidance weights it overshoots: docs/results/trace_sampler.md)
+    noisy_scale: str = "x0"
 
     def check(self) -> None:
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if not 0.0 <= self.eta <= 1.0:
+            raise ValueError(f"eta: must be in [0, 1], got {self.eta}")
+        if self.noisy_scale not in NOISY_SCALES:
+            raise ValueError(f"noisy_scale: expected one of {', '.join(NOISY_SCALES)}, got {self.noisy_scale!r}")
         if self.mode not in MODES:
             raise ValueError(f"guidance mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
         if self.selection not in SELECTIONS:
@@ -88,11 +105,27 @@ def _unconditional(model: TraceModel, ctx: Context):
 
 def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequence[Objective],
            options: SamplerOptions, seed: int = 0, progress: Optional[Progress] = None,
-           finalise: Optional[Callable[[Plans], Plans]] = None) -> SampleResult:
+           finalise: Optional[Callable[[Plans], Plans]] = None, workers: Optional[int] = None) -> SampleResult:
     """`finalise` edits the denoised plans before they are scored and chosen (the planner's stops at
-    final waypoints), so the choice sees the motion that will be executed."""
+    final waypoints), so the choice sees the motion that will be executed.
+
+    The same seed gives the same result on any number of threads: every torch op runs on one thread, and
+    the network's passes are split into CHUNKS fixed blocks of the batch that `workers` threads (default:
+    torch's thread count) share. With torch's own threading, float sums (GroupNorm's backward, the
+    guidance losses' reductions) were split by thread count: 1 and 2 threads gave plans mm apart, which
+    the sample choice and replanning amplified to metres (docs/results/trace_sampler.md)."""
+    workers = torch.get_num_threads() if workers is None else workers
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(max(1, min(workers, CHUNKS))) as pool:
+            return _sample(model, schedule, ctx, objectives, options, seed, ensure(progress), finalise, pool)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise, pool) -> SampleResult:
     options.check()
-    progress = ensure(progress)
     model.eval()
     n, s, horizon, dt = len(ctx.speed0), options.samples, model.cfg.horizon, model.cfg.dt
     gen = torch.Generator().manual_seed(seed)
@@ -104,41 +137,51 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
         return x.repeat_interleave(s, 0)
 
     cond, feats, speed0 = rep(cond), rep(feats), rep(ctx.speed0)
-    if uncond is not None:
-        uncond = (rep(uncond[0]), rep(uncond[1]))
+    inputs = [speed0, cond, feats] + ([rep(u) for u in uncond] if uncond is not None else [])
+    input_blocks = [t.tensor_split(CHUNKS) for t in inputs]
     guide = options.mode in ("clean", "noisy") and len(objectives) > 0
 
-    def predict(x_t, i):
+    def denoise(x_blocks, i, grad: bool) -> list[torch.Tensor]:
+        """x0 of each block of noisy actions, in parallel; with `grad`, each block keeps its graph."""
         t = int(schedule.timesteps[i])
-        tt = torch.full((n * s,), t, dtype=torch.long)
-        x0 = model(x_t, tt, speed0, cond, feats)
-        if uncond is not None:
-            x0 = classifier_free(schedule, x_t, x0, model(x_t, tt, speed0, *uncond), t, options.w)
-        return x0
+
+        def block(xb, sb, cb, fb, *uncond_b):
+            with torch.set_grad_enabled(grad):  # grad mode is per thread
+                tt = torch.full((len(xb),), t, dtype=torch.long)
+                x0 = model(xb, tt, sb, cb, fb)
+                if uncond_b:
+                    x0 = classifier_free(schedule, xb, x0, model(xb, tt, sb, *uncond_b), t, options.w)
+                return x0
+
+        return list(pool.map(block, x_blocks, *input_blocks))
+
+    def through_denoiser(x_blocks, x0_blocks, grad_x0) -> torch.Tensor:
+        """(d x0 / d x_t)^T grad_x0, block by block in parallel."""
+        vjp = lambda xb, yb, gb: torch.autograd.grad(yb, xb, gb)[0]
+        return torch.cat(list(pool.map(vjp, x_blocks, x0_blocks, grad_x0.tensor_split(CHUNKS))))
 
     def plans(actions):
         return to_world(model.states(actions, speed0), ctx.world_from_agent, n, s, dt)
 
     x = torch.randn(n * s, horizon, 2, generator=gen)
+    stepper = Stepper(schedule, options.solver, options.eta)
     total = len(schedule.timesteps)
     for k, i in enumerate(reversed(range(total))):
-        if guide and options.mode == "clean" and i > 0 and options.through_denoiser:
-            x_in = x.detach().requires_grad_(True)
-            x0 = predict(x_in, i)
-            x0 = x0.detach() - _gradient(total_loss(objectives, plans(x0)), x_in)
-        elif guide and options.mode == "clean" and i > 0:
-            with torch.no_grad():
-                x0 = predict(x, i)
-            x0_in = x0.requires_grad_(True)
-            x0 = x0.detach() - _gradient(total_loss(objectives, plans(x0_in)), x0_in)
-        else:
-            with torch.no_grad():
-                x0 = predict(x, i)
-        mean, std = schedule.posterior(x0.detach(), x, i)
+        clean = guide and options.mode == "clean" and i > 0
+        through = clean and options.through_denoiser
+        x_blocks = [b.detach().requires_grad_(through) for b in x.tensor_split(CHUNKS)]
+        x0_blocks = denoise(x_blocks, i, through)
+        x0 = torch.cat([b.detach() for b in x0_blocks])
+        if clean:  # the gradient of J on x0, taken through the denoiser w.r.t. x_t (or on x0 only), off x0
+            grad = _loss_gradient(objectives, plans, x0)
+            if grad is not None:
+                x0 = x0 - (through_denoiser(x_blocks, x0_blocks, grad) if through else grad)
+        mean, std = stepper.step(x0, x, i)
         if guide and options.mode == "noisy" and i > 0:
-            m = mean.detach().requires_grad_(True)
-            mean = mean - _gradient(total_loss(objectives, plans(m)), m)
-        x = (mean + std * torch.randn(x.shape, generator=gen)).detach() if i > 0 else mean.detach()
+            grad = _loss_gradient(objectives, plans, mean)
+            if grad is not None:
+                mean = mean - _noisy_scale(options.noisy_scale, stepper, std, i) * grad
+        x = mean + std * torch.randn(x.shape, generator=gen) if i > 0 and std > 0 else mean
         progress.report((k + 1) / total, f"denoising step {k + 1}/{total}")
 
     with torch.no_grad():
@@ -157,11 +200,19 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
                         chosen=chosen)
 
 
-def _gradient(loss, wrt: torch.Tensor) -> torch.Tensor:
-    """dJ/d(wrt); zero when no objective is active (e.g. no footprint touches an obstacle)."""
+def _loss_gradient(objectives, plans, actions: torch.Tensor) -> Optional[torch.Tensor]:
+    """dJ/d(actions) of the guidance J on their plans; None when no objective is active (e.g. no footprint
+    touches an obstacle)."""
+    at = actions.detach().requires_grad_(True)
+    with torch.enable_grad():
+        loss = total_loss(objectives, plans(at))
     if not isinstance(loss, torch.Tensor) or not loss.requires_grad:
-        return torch.zeros_like(wrt)
-    return torch.autograd.grad(loss, wrt)[0]
+        return None
+    return torch.autograd.grad(loss, at)[0]
+
+
+def _noisy_scale(kind: str, stepper: Stepper, std: float, i: int) -> float:
+    return {"x0": lambda: stepper.x0_coefficient(i), "variance": lambda: std ** 2, "none": lambda: 1.0}[kind]()
 
 
 def choose(losses: dict[str, torch.Tensor], n: int, s: int, filtering: bool) -> np.ndarray:
