@@ -106,7 +106,8 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
     weight_agent: FloatProperty(name="Agent Weight", default=1000.0, min=0.0)
     weight_group: FloatProperty(name="Group Weight", default=500.0, min=0.0)
     weight_obstacle: FloatProperty(name="Obstacle Weight", default=10.0, min=0.0,
-                                   description="As for 100 denoising steps; fewer steps scale it by 100 / steps")
+                                   description="As for 100 denoising steps (like every weight here and in a scene "
+                                               "file); the engine scales it by 100 / steps for fewer")
     social_distance: FloatProperty(name="Social Distance", default=0.2, min=0.0, max=5.0, unit='LENGTH')
     use_target_speed: BoolProperty(name="Target Speed")
     target_speed: FloatProperty(name="Target Speed", default=1.2, min=0.0, max=5.0, unit='VELOCITY')

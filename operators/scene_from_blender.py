@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 from mathutils import Vector
 
-from ..trace_pace_addon.trace.weights import weights_for_steps
 from . import crowd_objects
 
 
@@ -172,10 +171,10 @@ def read_scene(context, folder: Path) -> tuple[dict, dict]:
         "social_distance": settings.social_distance,
         "target_speed": settings.target_speed if settings.use_target_speed else None,
         "speed_limit": settings.speed_limit if settings.use_speed_limit else None,
-        # the panel's weights are the paper's (100-step sampler); the scene gets them for the chosen steps
-        "weights": weights_for_steps(settings.steps, {
-            "waypoint": settings.weight_waypoint, "agent_avoidance": settings.weight_agent,
-            "social_groups": settings.weight_group, "obstacle_avoidance": settings.weight_obstacle}),
+        # as the panel shows them: weights for the 100-step sampler, which the engine scales for --steps
+        # (trace/weights.py), the same as a scene file's or the defaults
+        "weights": {"waypoint": settings.weight_waypoint, "agent_avoidance": settings.weight_agent,
+                    "social_groups": settings.weight_group, "obstacle_avoidance": settings.weight_obstacle},
     }
     data = {"version": 1, "duration": settings.duration, "fps": max(1, min(240, round(scene.render.fps / scene.render.fps_base))),
             "seed": settings.seed, "agents": agents, "groups": list(groups.values()), "obstacles": obstacles,

@@ -73,11 +73,14 @@ assert [w["position"] for w in data["agents"][ia]["waypoints"]] == [[5.0, 0.0], 
 assert data["agents"][ia]["waypoints"][0]["time"] == 3.0 and data["agents"][ia]["waypoints"][1]["time"] is None
 assert sorted(data["groups"][0]) == sorted([a.name, b.name])
 assert names[f"agents[{ia}].waypoints[1]"] == route[1].name
-# guidance weights are set as for 100 denoising steps; the scene carries them for the chosen steps
+# guidance weights mean one thing (issue 11): as for 100 denoising steps in the panel, the scene file and
+# the defaults; the scene carries the panel's values and the engine scales them, once, for the steps
+from bl_ext.user_default.trace_pace.trace_pace_addon.trace.weights import DEFAULT_WEIGHTS, weights_for
 settings.steps, settings.weight_obstacle = 10, 10.0
 data, _ = scene_from_blender.read_scene(bpy.context, Path(tempfile.mkdtemp()))
-assert data["guidance"]["weights"]["obstacle_avoidance"] == 100.0
+assert data["guidance"]["weights"]["obstacle_avoidance"] == 10.0 == DEFAULT_WEIGHTS["obstacle_avoidance"]
 assert data["guidance"]["weights"]["waypoint"] == settings.weight_waypoint
+assert weights_for(10, data["guidance"]["weights"]) == weights_for(10) and weights_for(10)["obstacle_avoidance"] == 100.0
 
 bpy.ops.crowd.dissolve_group()
 assert a.trace_pace.group == b.trace_pace.group == ""
@@ -213,7 +216,8 @@ scene.trace_pace.bake_state = 'STALE'
 stale_log = []
 sidebar.CROWD_PT_main.draw(types.SimpleNamespace(layout=Layout(stale_log)), bpy.context)
 assert ("label", "Baked crowd is out of date") in stale_log
-assert stale_log.count(("operator", "crowd.animate")) == 2 and stale_log.count(("operator", "crowd.clear")) == 2
+# (Animate, Animate Selected, Animate Again)
+assert stale_log.count(("operator", "crowd.animate")) == 3 and stale_log.count(("operator", "crowd.clear")) == 2
 scene.trace_pace.bake_state = 'NONE'
 bpy.context.window_manager.trace_pace_job.running = True
 

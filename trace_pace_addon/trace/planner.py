@@ -53,6 +53,7 @@ from .config import TraceConfig
 from .diffusion import Normaliser, Schedule
 from .model import TraceModel
 from .sampler import Context, SamplerOptions, sample
+from .weights import weights_for
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "trace"
 DEFAULT_WEIGHTS_FILE = ASSETS / "trace.pt"
@@ -177,7 +178,7 @@ def scene_objectives(scene: CrowdScene, raster: maps.WorldRaster, start: np.ndar
     """The guidance of one planning call for a `steps`-step sampler; `reached[i]` = how many of agent i's
     waypoints are done."""
     g = scene.guidance
-    weights = {**G.weights_for_steps(steps), **g.weights}
+    weights = weights_for(steps, g.weights)  # given and default weights scaled alike (weights.py)
     n = len(scene.agents)
     goal, step = np.zeros((n, 2)), np.zeros(n, dtype=np.int64)
     v_pref = np.array([max(a.speed, 0.1) for a in scene.agents])

@@ -1,5 +1,9 @@
 """Guidance weights (no torch, so the Blender add-on can read them): the released ones and their scaling
-for strided samplers."""
+for strided samplers.
+
+A weight means one thing everywhere: its value for the 100-step sampler the released weights go with. The
+defaults, a scene's `guidance.weights` (JSON, command line) and Blender's panel all give weights that way,
+and the planner scales them, once, for the sampler's step count (`weights_for`)."""
 from __future__ import annotations
 
 from typing import Optional
@@ -22,3 +26,9 @@ def weights_for_steps(steps: int, base: Optional[dict] = None) -> dict:
     if "obstacle_avoidance" in weights:
         weights["obstacle_avoidance"] *= REFERENCE_STEPS / max(1, min(steps, REFERENCE_STEPS))
     return weights
+
+
+def weights_for(steps: int, given: Optional[dict] = None) -> dict:
+    """What a `steps`-step sampler uses: the defaults with a scene's `given` weights over them, all scaled
+    for the step count alike (a given weight equal to the default changes nothing)."""
+    return weights_for_steps(steps, {**DEFAULT_WEIGHTS, **(given or {})})
