@@ -151,8 +151,13 @@ def test_a_users_own_file_needs_no_checksum(bundled_copy, tmp_path):
 
 
 def test_updating_one_folder_keeps_the_other_entries(bundled_copy, tmp_path):
+    nested = bundled_copy / "pace" / "older" / "config.json"  # another bundle below the updated folder
+    nested.parent.mkdir()
+    nested.write_text("{}")
+    assets_check.update_checksums(root=bundled_copy)
     before = assets_check.read_manifest(bundled_copy)
     _flip_bits(bundled_copy / "pace" / "tracker.pt")  # as a new bundle would rewrite it
+    nested.write_text('{"damaged": 1}')
     (bundled_copy / "pace" / ".tracker.pt.x.part.pt").write_bytes(b"half-written")
     assert assets_check.update_checksums(bundled_copy / "pace") == bundled_copy / assets_check.MANIFEST
     after = assets_check.read_manifest(bundled_copy)
@@ -160,7 +165,8 @@ def test_updating_one_folder_keeps_the_other_entries(bundled_copy, tmp_path):
     assert after["pace/tracker.pt"] != before["pace/tracker.pt"]
     assert {k: v for k, v in after.items() if k != "pace/tracker.pt"} == \
         {k: v for k, v in before.items() if k != "pace/tracker.pt"}
-    assert assets_check.check_all(bundled_copy) == []
+    problems = assets_check.check_all(bundled_copy)
+    assert len(problems) == 1 and "older/config.json" in problems[0] and "damaged" in problems[0]
     assert assets_check.update_checksums(tmp_path / "elsewhere") is None  # a bundle outside assets/ has no manifest
 
 

@@ -67,9 +67,11 @@ def read_manifest(root: Optional[Path] = None) -> dict[str, str]:
     return entries
 
 
-def bundled_files(folder: Path) -> list[Path]:
-    """The covered files under `folder`, sorted; temporary files of an interrupted write are left out."""
-    return sorted(p for p in Path(folder).rglob("*") if p.is_file() and p.suffix in COVERED
+def bundled_files(folder: Path, recursive: bool = True) -> list[Path]:
+    """The covered files in `folder` (and below, if `recursive`), sorted; temporary files of an interrupted
+    write are left out."""
+    found = Path(folder).rglob("*") if recursive else Path(folder).glob("*")
+    return sorted(p for p in found if p.is_file() and p.suffix in COVERED
                   and not p.name.startswith(".") and ".part" not in p.name)
 
 
@@ -95,20 +97,21 @@ def verify_asset(path, root: Optional[Path] = None) -> None:
                            f"{restore}")
 
 
-def update_checksums(under=None, root: Optional[Path] = None) -> Optional[Path]:
-    """Record the checksums of the covered files under `under` (a folder or a file; default all of `root`) in
-    the manifest, keeping every other entry; returns the manifest, or None when `under` is outside `root`
-    (a bundle written elsewhere is a user's file)."""
+def update_checksums(folder=None, root: Optional[Path] = None) -> Optional[Path]:
+    """Record the covered files directly in `folder` (what a bundle step wrote; the folders below it, other
+    bundles, keep their entries, so their damage is not blessed) in the manifest; no `folder`: every file
+    under `root`. Returns the manifest, or None when `folder` is outside `root` (a bundle written elsewhere
+    is a user's file)."""
     from .result import atomic_output
     root = Path(root or ASSETS).resolve()
-    under = Path(under).resolve() if under else root
-    if under != root and root not in under.parents:
-        return None
-    entries = {} if under == root else {
-        name: digest for name, digest in read_manifest(root).items()
-        if (root / name) != under and under not in (root / name).parents}
-    for f in (bundled_files(under) if under.is_dir() else [under] if under.is_file() else []):
-        entries[f.relative_to(root).as_posix()] = file_digest(f)
+    if folder is None:
+        entries = {f.relative_to(root).as_posix(): file_digest(f) for f in bundled_files(root)}
+    else:
+        folder = Path(folder).resolve()
+        if folder != root and root not in folder.parents:
+            return None
+        entries = {name: digest for name, digest in read_manifest(root).items() if (root / name).parent != folder}
+        entries.update({f.relative_to(root).as_posix(): file_digest(f) for f in bundled_files(folder, recursive=False)})
     manifest = root / MANIFEST
     with atomic_output(manifest, "checksum manifest") as tmp:
         tmp.write_text("".join(f"{entries[name]}  {name}\n" for name in sorted(entries)), encoding="utf-8")
