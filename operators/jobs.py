@@ -117,6 +117,9 @@ class _EngineJob:
                 if settings.motion == 'physics':
                     args += ["--policy", physics_policy(context)]
                 args += ["--motion", settings.motion, "--bodies"]
+            prefs = preferences.get(context)
+            if prefs is not None and prefs.allow_outside_files:  # the artist's explicit choice (issue 14)
+                args.append("--allow-outside-files")
             python = engine_python(context)
             (self.folder / "scene.json").write_text(json.dumps(data))
             self.worker = worker_client.WorkerJob(python, args, self.folder)

@@ -183,7 +183,11 @@ def read_scene(context, folder: Path) -> tuple[dict, dict]:
 
 
 def name_the_object(message: str, names: dict) -> str:
-    """Prefix an engine message such as `obstacles[1].polygon: ...` with the Blender object it is about."""
+    """Prefix an engine message such as `obstacles[1].polygon: ...` with the Blender object it is about, and
+    name the obstacle one is inside of ("inside an obstacle (obstacles[2])" -> "inside obstacle 'Kiosk'")."""
+    message = re.sub(r"an obstacle \((obstacles\[\d+\])(?:, ([^)]*))?\)",
+                     lambda m: (f"obstacle '{names[m[1]]}'" + (f" ({m[2]})" if m[2] else "")) if m[1] in names else m[0],
+                     message)
     m = re.match(r"agents\[(\d+)\] \(id .*?\)\.waypoints\[(\d+)\]", message)
     if m and f"agents[{m[1]}].waypoints[{m[2]}]" in names:
         return f"Waypoint '{names[f'agents[{m[1]}].waypoints[{m[2]}]']}': {message}"

@@ -1,6 +1,7 @@
-"""Add-on preferences: which Python runs the engine, and optional TRACE weights and physics policy files."""
+"""Add-on preferences: which Python runs the engine, optional TRACE weights and physics policy files, and
+whether scenes may use files outside their folder (the worker's --allow-outside-files)."""
 import bpy
-from bpy.props import StringProperty
+from bpy.props import BoolProperty, StringProperty
 
 ADDON_PACKAGE = __package__.rpartition(".")[0]  # the extension's own module, e.g. bl_ext.user_default.trace_pace
 
@@ -19,11 +20,17 @@ class CROWD_AddonPreferences(bpy.types.AddonPreferences):
         name="Physics Policy", subtype='FILE_PATH',
         description="A physics tracker policy .pt file (Motion: Physics). Empty: the one bundled in assets/pace")
 
+    allow_outside_files: BoolProperty(
+        name="Allow Files Outside the Scene's Folder",
+        description="Let the engine read files a scene names outside the scene's own folder (terrain meshes, "
+                    "heightfields). Off: such a scene is refused, naming the file")
+
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "python_path")
         layout.prop(self, "trace_weights")
         layout.prop(self, "pace_policy")
+        layout.prop(self, "allow_outside_files")
         layout.operator("crowd.check_engine", icon='CHECKMARK')
 
 

@@ -60,10 +60,12 @@ for c in box.users_collection:
 coll.objects.link(box)
 settings.obstacles = coll
 before = snapshot()
-expect_error(bpy.ops.crowd.plan, f"Agent '{a.name}'", "inside an obstacle")
+expect_error(bpy.ops.crowd.plan, f"Agent '{a.name}'", "inside obstacle 'Kiosk'")
 box.location = (3.0, 0.0, 1.0)
 wp = crowd_objects.waypoints_of(a, scene)[0]
-expect_error(bpy.ops.crowd.animate, f"Waypoint '{wp.name}'", "inside an obstacle")
+expect_error(bpy.ops.crowd.animate, f"Waypoint '{wp.name}'", "inside obstacle 'Kiosk'")  # names the obstacle
+box.location = (-1.8, 0.0, 1.0)   # a's body (0.3 m) overlaps it
+expect_error(bpy.ops.crowd.plan, f"Agent '{a.name}'", "overlaps obstacle 'Kiosk' (")
 box.location = (10.0, 10.0, 1.0)
 # A flat plane among the obstacles is refused by name (it used to become a 1 cm obstacle).
 bpy.ops.mesh.primitive_plane_add(size=1.0, location=(8.0, 8.0, 0.0))
@@ -168,3 +170,27 @@ print("OK")
         assert len([p for p in stage.Traverse() if p.IsA(UsdSkel.Skeleton)]) == n, name
         lights = [p.GetPath() for p in stage.Traverse() if "Light" in p.GetTypeName()]
         assert not lights, (name, lights)  # the crowd only: not the world's dome light
+
+
+def test_outside_files_preference_reaches_the_worker(tmp_path):
+    """Issue 14: only the artist's explicit choice (a preference) lets the engine read files outside a scene's folder."""
+    run_bpy(BUILD + '''
+from bl_ext.user_default.trace_pace.operators import jobs
+agent(-3.0, 0.0, goal=(3.0, 0.0))
+
+
+def worker_args():
+    job = jobs._EngineJob(bpy.context, False)
+    try:
+        job.worker.wait()
+        assert job.worker.error is None, job.worker.error
+        return job.worker.process.args
+    finally:
+        job.discard()
+
+
+assert not prefs.allow_outside_files and "--allow-outside-files" not in worker_args()
+prefs.allow_outside_files = True
+assert "--allow-outside-files" in worker_args()
+print("OK")
+''', tmp_path)

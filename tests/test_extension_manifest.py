@@ -68,6 +68,12 @@ def test_validate_build_install_enable_disable(tmp_path):
     top = {n.split("/")[0] for n in names}
     assert top <= ALLOWED_TOP, top - ALLOWED_TOP
     assert {"__init__.py", "operators", "panels", "trace_pace_addon"} <= top
+    # the models the add-on uses, and none it cannot select (24 MB of evaluation models used to ship)
+    assert {"assets/trace/trace.pt", "assets/trace/config.json", "assets/pace/tracker.pt", "assets/pace/value.pt",
+            "assets/motion/motion_db.npz", "assets/CHECKSUMS.sha256"} <= set(names)
+    assert not [n for n in names if n.startswith(("assets/trace/eth_ucy/", "assets/trace/mixed/"))
+                or n == "assets/pace/checkpoint.pt"]
+    assert zip_path.stat().st_size < 12e6, zip_path.stat().st_size
     assert not any("__pycache__" in n or n.endswith(".pyc") for n in names)
     out = subprocess.run([sys.executable, str(BLENDER_EXT), "validate", str(zip_path)], capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr

@@ -87,13 +87,20 @@ def test_group_member_missing_and_group_of_one():
 def test_agent_inside_obstacle():
     d = base_scene()
     d["agents"][1]["position"] = [3.0, 4.0]
-    rejects(d, "agents[1] (id 'a1').position", "inside an obstacle")
+    rejects(d, "agents[1] (id 'a1').position", "inside an obstacle (obstacles[0])")
 
 
 def test_waypoint_inside_obstacle():
     d = base_scene()
     d["agents"][0]["waypoints"][0]["position"] = [3.5, 3.5]
-    rejects(d, "agents[0] (id 'a0').waypoints[0].position", "inside an obstacle")
+    rejects(d, "agents[0] (id 'a0').waypoints[0].position", "inside an obstacle (obstacles[0])")
+
+
+def test_the_obstacle_it_is_inside_is_named():
+    d = base_scene()
+    d["obstacles"].insert(0, {"polygon": [[20, 20], [21, 20], [21, 21]], "height": 1.0})
+    d["agents"][0]["waypoints"][0]["position"] = [3.5, 3.5]
+    rejects(d, "agents[0] (id 'a0').waypoints[0].position", "inside an obstacle (obstacles[1])")
 
 
 def test_agent_outside_walkable_area():

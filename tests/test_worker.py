@@ -94,7 +94,7 @@ def test_errors_are_one_json_line_and_leave_no_files(tmp_path):
     wall = {"polygon": [[-1, -1], [1, -1], [1, 1], [-1, 1]], "height": 2.0}
     scene = _scene(tmp_path, TWO, obstacles=[wall])
     code, lines = _worker("--scene", scene, "--out", "r.npz", cwd=tmp_path)
-    assert code == 1 and lines == [{"error": "agents[0] (id 'a').position: inside an obstacle"}]
+    assert code == 1 and lines == [{"error": "agents[0] (id 'a').position: inside an obstacle (obstacles[0])"}]
     assert not (tmp_path / "r.npz").exists()
 
     code, lines = _worker("--scene", tmp_path / "missing.json", "--out", "r.npz", cwd=tmp_path)

@@ -521,22 +521,29 @@ def _check_agents(agents: list[Agent], obstacles, walkable) -> None:
     def where(i):
         return f"agents[{i}] (id {agents[i].id!r})"
 
+    def which(point, near: float = 0.0) -> str:
+        """The first obstacle containing `point` (or within `near` of it), by field: 'obstacles[2]'."""
+        p = shapely.Point(*point)
+        return next(f"obstacles[{k}]" for k, o in enumerate(obstacles) if o.distance(p) <= near + 1e-9)
+
     if blocked is not None:
         shapely.prepare(blocked)
         inside = shapely.contains_xy(blocked, pos[:, 0], pos[:, 1])
         if inside.any():
-            raise SceneError(f"{where(int(np.argmax(inside)))}.position: inside an obstacle")
+            i = int(np.argmax(inside))
+            raise SceneError(f"{where(i)}.position: inside an obstacle ({which(pos[i])})")
         gap = shapely.distance(blocked, shapely.points(pos))
         touching = gap < rad - 1e-9
         if touching.any():
             i = int(np.argmax(touching))
             raise SceneError(f"{where(i)}.position: its body (radius {rad[i]:.2f} m) overlaps an obstacle "
-                             f"({gap[i]:.2f} m from it)")
+                             f"({which(pos[i], rad[i])}, {gap[i]:.2f} m from it)")
         if len(wp_pos):
             inside = shapely.contains_xy(blocked, wp_pos[:, 0], wp_pos[:, 1])
             if inside.any():
                 k = int(np.argmax(inside))
-                raise SceneError(f"{where(int(wp_agent[k]))}.waypoints[{int(wp_index[k])}].position: inside an obstacle")
+                raise SceneError(f"{where(int(wp_agent[k]))}.waypoints[{int(wp_index[k])}].position: inside an "
+                                 f"obstacle ({which(wp_pos[k])})")
     if free is not None:
         shapely.prepare(free)
         outside = ~shapely.intersects_xy(free, pos[:, 0], pos[:, 1])
