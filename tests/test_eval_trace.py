@@ -161,3 +161,19 @@ def test_paper_numbers_sit_beside_ours():
     assert report.beside(0.0123, report.PAPER_TABLE1[("obstacle", "TRACE")][1]) == "0.012 (0.014)"
     assert report.beside(float("nan"), None) == "-"
     assert report.PAPER_TABLE1[("-", "ground truth")][1:3] == (0.0, 0.0)
+
+
+def test_table1_prints_disk_and_box_scores_beside_the_paper(tmp_path_factory):
+    d = tmp_path_factory.mktemp("orca_table1")
+    orca_gen.generate("maps", 10, seed=4, out_dir=d / "scenes")
+    cache = samples.extract_orca(d / "scenes", d / "samples_tiny")[0]
+    options = T1.Table1Options(cache=cache, orca_scenes=d / "scenes" / "scenes_train.npz", scenes=2, samples=2,
+                               steps=2, rows=("waypoint",), orca=False)
+    text = T1.table_orca(options, E.Progress())
+    assert "| obstacle coll (disk) | obstacle coll (box, old) | agent coll (disk) | agent coll (old) |" in text
+    rows = {tuple(c.strip() for c in line.strip("|").split("|")[:2]): line for line in text.split("\n")
+            if line.startswith("| TRACE") or line.startswith("| ground")}
+    assert set(rows) == {("TRACE", "waypoint"), ("TRACE-Filter", "waypoint"), ("TRACE-Noisy", "waypoint"),
+                         ("ground truth", "-")}
+    assert "(0.105) |" in rows[("TRACE", "waypoint")]  # the paper's waypoint error beside ours
+    assert "| 0.000 | 0.000 (0.000) |" in rows[("ground truth", "-")]  # guide err, then the disk obstacle score

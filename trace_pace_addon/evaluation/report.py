@@ -23,10 +23,11 @@ PAPER_TABLE1 = {
     ("-", "ground truth"): (None, 0.0, 0.0, None, None, None),  # "the ORCA data has no collisions at all"
 }
 
-# Table 2 (nuScenes, closed loop, TRACE trained on mixed data): (guide, w) -> guidance error (m).
-PAPER_TABLE2_MIXED = {("waypoint", 0.0): 0.551, ("waypoint", -0.5): 0.366,
-                      ("waypoint perturbed", 0.0): 1.129, ("waypoint perturbed", -0.5): 0.802,
-                      ("social groups", 0.0): 0.244, ("social groups", -0.5): 0.245}
+# Table 2 (nuScenes, closed loop): guidance errors (m) of waypoint, perturbed waypoint and social groups, by our
+# model of the same kind and w: "mixed" = TRACE trained on mixed data, "ETH/UCY" = trained on real data only
+# (the paper's nuScenes-only model, at w = -0.5).
+PAPER_TABLE2 = {("mixed", 0.0): (0.551, 1.129, 0.244), ("mixed", -0.5): (0.366, 0.802, 0.245),
+                ("ETH/UCY", -0.5): (0.421, 0.977, 0.287)}
 
 
 def fmt(v, digits: int = 3) -> str:

@@ -115,7 +115,7 @@ def table_orca(options: Table1Options, progress: Progress) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]
     for method, gname, m in rows:
         paper = PAPER_TABLE1.get((gname, method), (None,) * 6)
-        lines.append(f"| {method} | {gname} | {beside(m['guide_err'], paper[0] if 'waypoint' in gname else None)} | "
+        lines.append(f"| {method} | {gname} | {beside(m['guide_err'], paper[0] if m['guide_err'] == m['guide_err'] else None)} | "
                      f"{beside(m['obstacle_disk'], paper[1])} | {fmt(m['obstacle'])} | {beside(m['agent_disk'], paper[2])} | "
                      f"{fmt(m['agent'])} | {beside(m['emd_speed'], paper[3])} | {beside(m['emd_lon'], paper[4])} | "
                      f"{beside(m['emd_lat'], paper[5])} |")

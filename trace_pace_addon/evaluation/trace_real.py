@@ -18,7 +18,7 @@ from ..trace.config import TraceConfig
 from ..trace.diffusion import Schedule
 from ..trace.planner import DEFAULT_WEIGHTS_FILE, load_model
 from ..trace.sampler import SamplerOptions
-from .report import PAPER_TABLE2_MIXED, beside, fmt
+from .report import PAPER_TABLE2, beside, fmt
 from .trace_problems import (WAYPOINT_STEP, EvalScene, SamplingOptions, guidance_weights, load_eval_scenes,
                              load_forecast_batches, run_row, score)
 
@@ -171,11 +171,9 @@ def table_guidance(options: Table2Options, progress: Progress) -> list[str]:
                      targets_fn=lambda sc, k: noisy_targets[k])
         pw_err = score(scenes, pw.positions, pw.headings, {"waypoint"}, noisy_targets)["guide_err"]
         gr = run_row(model, schedule, scenes, {"groups"}, "clean", opts, weights, options.seed, sub.sub(2 / 3, 1.0))
-        paper = {g: PAPER_TABLE2_MIXED.get((g, w)) if name == "mixed" else None
-                 for g in ("waypoint", "waypoint perturbed", "social groups")}
-        lines.append(f"| {name} | {split} | {w} | {len(scenes)} | {beside(wp_err, paper['waypoint'])} | "
-                     f"{beside(pw_err, paper['waypoint perturbed'])} | "
-                     f"{beside(_group_loss(scenes, gr.positions), paper['social groups'])} |")
+        paper = PAPER_TABLE2.get((name, w), (None, None, None))
+        lines.append(f"| {name} | {split} | {w} | {len(scenes)} | {beside(wp_err, paper[0])} | "
+                     f"{beside(pw_err, paper[1])} | {beside(_group_loss(scenes, gr.positions), paper[2])} |")
         print(lines[-1], flush=True)
     return lines
 
@@ -200,8 +198,9 @@ def table_real(options: Table2Options, progress: Progress) -> str:
                   f"{options.samples} samples, clean guidance with filtering. Errors (m): waypoint = min distance to the "
                   "ground-truth position at 4 s; perturbed = to that plus 2 m Gaussian noise; group dist err = mean "
                   "|d - 1.5 m| of default-group members to their nearest fellow member under social-group guidance. "
-                  "In brackets, beside the mixed model: the paper's Table 2 guidance error of TRACE trained on mixed "
-                  "data at the same w (nuScenes, closed loop, waypoint 9 s ahead: not the same protocol).", ""]
+                  "In brackets: the paper's Table 2 guidance error of TRACE trained on mixed data (beside our mixed "
+                  "model, same w) and on real data only (beside our ETH/UCY model, w = -0.5); nuScenes, closed loop, "
+                  "waypoint 9 s ahead, so not the same protocol.", ""]
         lines += table_guidance(options, progress.sub(0.5, 1.0))
     return "\n".join(lines)
 
