@@ -83,13 +83,14 @@ def test_kinematic_motion_of_locked_agents_is_kept():
 
 @pytest.mark.parametrize("change, only, message", [
     (dict(start_b=(0.0, -3.0)), ["a"], "b start elsewhere"),
+    (dict(duration=3.0), ["a"], "lasts 2.0 s, the scene 3.0 s"),
     ({}, ["x"], "not in the scene: x"),
     ({}, [], "no agent to re-plan"),
 ])
 def test_what_does_not_fit_is_named(change, only, message):
     before = plan(CrowdScene.from_dict(crossing(duration=2.0)))
     with pytest.raises(L.LockError, match=message):
-        L.replan(CrowdScene.from_dict(crossing(duration=2.0, **change)), before, only)
+        L.replan(CrowdScene.from_dict(crossing(**{"duration": 2.0, **change})), before, only)
 
 
 def test_physics_and_other_agents_are_refused():

@@ -55,6 +55,10 @@ class LockedPaths:
                             "renamed since): plan everyone again")
         if abs(result.plan_dt - PLAN_DT) > 1e-9:
             raise LockError(f"the earlier result is planned at {result.plan_dt} s steps, not {PLAN_DT} s")
+        frames = int(round(scene.duration / PLAN_DT)) + 1
+        if result.plan_positions.shape[1] != frames:
+            raise LockError(f"the earlier result lasts {(result.plan_positions.shape[1] - 1) * PLAN_DT:.1f} s, the "
+                            f"scene {scene.duration:.1f} s: plan everyone again for the new duration")
         unknown = [a for a in only if a not in ids]
         if unknown:
             raise LockError(f"agent(s) to re-plan not in the scene: {', '.join(unknown)}")
