@@ -7,7 +7,7 @@ import torch
 from trace_pace_addon.progress import Cancelled, Progress
 from trace_pace_addon.trace import guidance as G
 from trace_pace_addon.trace.config import DiffusionConfig, ModelConfig
-from trace_pace_addon.trace.diffusion import Normaliser, Schedule, cosine_alphas_cumprod
+from trace_pace_addon.trace.diffusion import Normaliser, Schedule, Stepper, cosine_alphas_cumprod
 from trace_pace_addon.trace.model import TraceModel
 from trace_pace_addon.trace.sampler import Context, SamplerOptions, sample
 
@@ -126,3 +126,73 @@ def test_finalise_edits_plans_before_the_choice_and_guidance_only_losses_are_not
     favour0 = G.Objective("shaping", 1e6, lambda p: torch.arange(4.0)[None].expand(1, 4).clone(), select=False)
     r = sample(model, sch, ctx, [waypoint, favour0], opts, seed=0, finalise=finalise)
     assert r.chosen.tolist() == [2] and set(r.losses) == {"waypoint", "shaping"}
+
+
+def test_ddim_with_eta_1_is_the_ddpm_posterior_and_every_solver_ends_on_x0():
+    sch = Schedule(sample_steps=10)
+    x0, xt = torch.randn(4, 52, 2), torch.randn(4, 52, 2)
+    ddpm, ddim = Stepper(sch, "ddpm"), Stepper(sch, "ddim", eta=1.0)
+    for i in (9, 5, 1):
+        (m1, s1), (m2, s2) = ddpm.step(x0, xt, i), ddim.step(x0, xt, i)
+        torch.testing.assert_close(m1, m2, rtol=1e-4, atol=1e-5)
+        assert abs(s1 - s2) < 1e-5 and ddpm.x0_coefficient(i) == pytest.approx(ddim.x0_coefficient(i), rel=1e-4)
+    deterministic = Stepper(sch, "ddim", eta=0.0)
+    assert deterministic.step(x0, xt, 5)[1] == 0.0 and deterministic.step(x0, xt, 5)[1] < ddpm.step(x0, xt, 5)[1]
+    for solver, eta in (("ddpm", 1.0), ("ddim", 0.0), ("dpm2m", 0.0), ("dpm2m", 1.0)):
+        mean, std = Stepper(sch, solver, eta).step(x0, xt, 0)
+        torch.testing.assert_close(mean, x0)
+        assert std == 0.0
+
+
+def test_dpm2m_is_second_order_it_uses_the_previous_x0():
+    sch = Schedule(sample_steps=10)
+    xt, a, b = torch.randn(2, 52, 2), torch.randn(2, 52, 2), torch.randn(2, 52, 2)
+    first = Stepper(sch, "dpm2m", 0.0).step(a, xt, 5)[0]
+    after_a, after_b = Stepper(sch, "dpm2m", 0.0), Stepper(sch, "dpm2m", 0.0)
+    after_a.step(a, xt, 6)
+    after_b.step(b, xt, 6)
+    torch.testing.assert_close(after_a.step(a, xt, 5)[0], first)  # constant x0: the extrapolation adds nothing
+    assert not torch.allclose(after_b.step(a, xt, 5)[0], first)
+    # the ODE step equals deterministic DDIM at first order
+    torch.testing.assert_close(first, Stepper(sch, "ddim", 0.0).step(a, xt, 5)[0], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("solver,eta", [("ddim", 0.0), ("dpm2m", 0.0), ("dpm2m", 1.0)])
+def test_few_step_solvers_are_guided_to_the_waypoint(solver, eta):
+    model, ctx, sch = tiny_model(), context(), Schedule(sample_steps=10)
+    model.denoiser = PassThrough()
+    goal = torch.tensor([[2.0, 2.0], [5.0, -2.0], [6.0, 2.5]])
+    obj = [G.Objective("waypoint", 3e4, lambda p: G.waypoint_any_time(p.positions, goal))]
+    err = {}
+    for mode in ("none", "clean"):
+        best, _ = sample(model, sch, ctx, obj, SamplerOptions(samples=6, steps=10, mode=mode, solver=solver, eta=eta), seed=0).best()
+        err[mode] = np.linalg.norm(best - goal.numpy()[:, None], axis=-1).min(1).mean()
+    assert err["clean"] < 0.6 * err["none"]
+
+
+def test_options_are_checked():
+    for bad in ({"solver": "euler"}, {"eta": 1.5}, {"noisy_scale": "sigma"}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            SamplerOptions(**bad).check()
+
+
+@pytest.mark.parametrize("mode,through", [("clean", True), ("clean", False), ("noisy", True)])
+def test_the_same_seed_gives_the_same_samples_on_any_thread_count(mode, through):
+    model, ctx, sch = tiny_model(), context(), Schedule(sample_steps=4)
+    goal = torch.tensor([[2.0, 2.0], [5.0, -2.0], [6.0, 2.5]])
+    obj = [G.Objective("waypoint", 3e4, lambda p: G.waypoint_any_time(p.positions, goal)),
+           G.agent_avoidance(1e3, torch.full((3,), 0.4), 0.2)]
+    opts = SamplerOptions(samples=5, steps=4, mode=mode, through_denoiser=through, w=-0.5)
+    threads = torch.get_num_threads()
+    try:
+        runs = []
+        for n in (1, 2, 3):
+            torch.set_num_threads(n)
+            runs.append(sample(model, sch, ctx, obj, opts, seed=7))
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.get_num_threads() == threads  # restored
+    for r in runs[1:]:
+        np.testing.assert_array_equal(r.positions, runs[0].positions)
+        np.testing.assert_array_equal(r.chosen, runs[0].chosen)
+    assert runs[0].positions.shape == (3, 5, 52, 2)

@@ -1,0 +1,39 @@
+"""Reproducibility across thread counts (issue 14): the same scene and seed give the same TRACE plan with 1
+and 2 threads, bit for bit. With torch's own intra-op threading the first plan of this scene already
+differed by ~3 mm (GroupNorm's backward and the guidance losses' sums split by thread count), and
+replanning amplified that to metres."""
+import numpy as np
+import pytest
+import torch
+
+from trace_pace_addon.pipeline import plan
+from trace_pace_addon.scene import CrowdScene
+from trace_pace_addon.trace.planner import DEFAULT_WEIGHTS_FILE
+
+pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS_FILE.is_file(), reason="bundled TRACE weights missing")
+
+
+def crossing(agents: int = 8, duration: float = 4.4) -> CrowdScene:
+    """Two streams crossing a box obstacle (the bench scene's layout, fewer agents): all guidances act."""
+    rows = []
+    for i in range(agents):
+        side, y = i % 2, -3.0 + 6.0 * (i // 2) / max(1, agents // 2 - 1)
+        x0, x1 = (-6.0, 6.0) if side == 0 else (6.0, -6.0)
+        rows.append({"id": f"p{i}", "position": [x0, y], "heading": 0.0 if side == 0 else np.pi, "speed": 1.3,
+                     "waypoints": [{"position": [x1, -y]}]})
+    return CrowdScene.from_dict({"version": 1, "duration": duration, "seed": 3, "agents": rows,
+                                 "obstacles": [{"polygon": [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]}]})
+
+
+def test_a_scene_plans_identically_on_one_and_two_threads():
+    scene, threads = crossing(), torch.get_num_threads()
+    results = []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            results.append(plan(scene, "trace", planner_options={"samples": 20, "steps": 5}))
+    finally:
+        torch.set_num_threads(threads)
+    one, two = results
+    assert one.plan_positions.shape[1] == 45  # two plans: t = 0 and t = 2 s
+    np.testing.assert_array_equal(one.plan_positions, two.plan_positions)
