@@ -203,3 +203,25 @@ def test_pace_bundle_records_its_files_in_the_manifest(bundled_copy, tmp_path, m
     train.bundle(run, bundled_copy / "pace")
     load_tracker(bundled_copy / "pace" / "tracker.pt")
     assert assets_check.check_all(bundled_copy) == []
+
+
+def test_trace_export_records_its_files_in_the_manifest(bundled_copy, tmp_path):
+    """`train trace --export assets/trace` rewrites trace.pt and config.json; the planner must accept them."""
+    from types import SimpleNamespace
+
+    from trace_pace_addon.trace.config import TraceConfig
+    from trace_pace_addon.trace.train import Trainer
+
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(bundled_copy / "trace" / "trace.pt", run / "best_ema.pt")
+    (run / "loss_curve.png").write_bytes(b"png")
+    (run / "train_log.txt").write_text("log\n")
+    trainer = object.__new__(Trainer)  # only what export() reads: no data, no training
+    config = TraceConfig.from_json(bundled_copy / "trace" / "config.json")
+    config.train.lr *= 2  # a retrained model's config differs from the bundled one
+    vars(trainer).update(export_dir=bundled_copy / "trace", run_dir=run, cfg=config, command="train trace",
+                         best_step=1, best_val=0.5, val_parts=[], best_elapsed=60.0, data=SimpleNamespace(names=[]))
+    trainer.export()
+    make_planner("trace", {"weights": str(bundled_copy / "trace" / "trace.pt")})
+    assert assets_check.check_all(bundled_copy) == []
