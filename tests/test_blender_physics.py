@@ -221,7 +221,7 @@ op = start(jobs.CROWD_OT_animate, ctx)
 result, seen, _ = run_to_end(jobs.CROWD_OT_animate, op, ctx)
 assert result == {'FINISHED'}, op.reports
 check_closed(op, ctx)
-assert any(m.startswith("physics") for _, m, _ in seen), seen
+assert any(m.startswith("following plan 1, 0.0 s: physics") for _, m, _ in seen), seen  # plan and stage named
 fractions = [f for f, _, _ in seen]
 assert fractions == sorted(fractions), fractions
 assert "physics_fell" in CrowdResult.load(stored()).extras
@@ -239,7 +239,7 @@ before = scene_state()
 status = settings.physics_status
 op = start(jobs.CROWD_OT_animate, ctx)
 t0 = time.time()
-while not state.message.startswith("physics "):
+while ": physics " not in state.message:
     time.sleep(0.05)
     result, _ = timer_step(jobs.CROWD_OT_animate, op, ctx)
     assert result == {'RUNNING_MODAL'}, (result, op.reports)
