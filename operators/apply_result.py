@@ -100,7 +100,7 @@ def apply_result(context, path: str, move: bool = False, stale_bake: str = 'KEEP
         uid = result_store.store(copy)
     draw_plans(context, result)
     settings.plan_uid = uid
-    settings.plan_signature = ""  # the engine operators set it for plans they can reuse
+    settings.plan_signature = settings.plan_agents = ""  # the engine operators set them for their own plans
     if result.has_motion:  # a new baked crowd: its physics outcome, or none (forgets the previous one)
         # rigs edited by hand since the bake stay edited, so the export must keep sampling the scene
         edited = only is not None and settings.bake_fingerprint != scene_export.fingerprint(scene)

@@ -68,6 +68,21 @@ def plan_signature(data: dict, folder: Path, planner_args: list) -> str:
     return h.hexdigest()
 
 
+def agent_digests(data: dict, folder: Path, planner_args: list) -> dict:
+    """What each agent's plan depends on beyond the other agents: {"scene": digest of all but the agents
+    (obstacles, terrain, guidance, duration, planner settings), "agents": {id: digest of the agent and its
+    group}}. Re-plan Changed plans again the agents whose digest changed while "scene" stays the same."""
+    rest = {k: v for k, v in data.items() if k not in ("agents", "groups")}
+    group_of = {m: sorted(g) for g in data.get("groups", []) for m in g}
+    agents = {a["id"]: hashlib.sha1(json.dumps([a, group_of.get(a["id"])], sort_keys=True).encode()).hexdigest()
+              for a in data["agents"]}
+    return {"scene": plan_signature(rest, folder, planner_args), "agents": agents}
+
+
+class NothingToDo(WorkerError):
+    """The run would change nothing (Re-plan Changed with no agent changed); reported as information."""
+
+
 def selected_agents(context) -> list:
     """Names of the agents the artist selected: directly, or through a waypoint, plan curve or rig of theirs."""
     chosen = set()
@@ -85,15 +100,18 @@ def selected_agents(context) -> list:
 class _EngineJob:
     """A prepared run: its folder, worker arguments and the field -> object names for error reports.
 
-    `selected_only`: only the selected agents are planned (and animated); the others keep their paths from
+    `agents` 'SELECTED' / 'CHANGED': only the selected agents, or those edited since the current plan (an
+    agent's own settings, waypoints or group), are planned (and animated); the others keep their paths from
     the current plan (Plan) or the baked crowd (Animate, while the bake is current: their rigs are kept too)
-    and are avoided where they walk."""
+    and are avoided where they walk. 'CHANGED' plans everyone when more than agents changed (`everyone`
+    says why)."""
 
-    def __init__(self, context, with_motion: bool, selected_only: bool = False):
+    def __init__(self, context, with_motion: bool, agents: str = 'ALL'):
         settings = context.scene.trace_pace
         self.folder = Path(tempfile.mkdtemp(prefix="trace_pace_job_"))
         self.reused_plan = False
         self.only = self.rebake_only = None
+        self.everyone = ""
         try:
             data, self.names = scene_from_blender.read_scene(context, self.folder)
             planner = ["--planner", settings.planner]
@@ -102,12 +120,20 @@ class _EngineJob:
                             "--steps", settings.steps, "--cfg-weight", settings.cfg_weight,
                             "--guidance-mode", settings.guidance_mode, "--selection", settings.selection]
             self.signature = plan_signature(data, self.folder, planner)
+            self.digests = agent_digests(data, self.folder, planner)
             args = ["--scene", self.folder / "scene.json", "--out", self.folder / "result.npz"] + planner
             # The plan reused only where motion follows it as it is (physics replans from the bodies).
             self.reusable = not with_motion or settings.motion == 'kinematic'
             plan = result_store.path_of(settings.plan_uid)
-            if selected_only:
-                args += self._lock_others(context, with_motion)
+            if agents == 'CHANGED':
+                self.only = self._changed(settings, with_motion)
+            elif agents == 'SELECTED':
+                self.only = selected_agents(context)
+                if not self.only:
+                    raise WorkerError(f"{self._verb(with_motion, agents)}: select the agents to plan again (or a "
+                                      "waypoint, plan curve or rig of theirs)")
+            if self.only:
+                args += self._lock_others(context, with_motion, agents)
             elif with_motion and self.reusable and plan is not None and settings.plan_signature == self.signature:
                 args += ["--plan-from", plan]
                 self.reused_plan = True
@@ -127,12 +153,30 @@ class _EngineJob:
             self.discard()
             raise
 
-    def _lock_others(self, context, with_motion: bool) -> list:
+    @staticmethod
+    def _verb(with_motion: bool, agents: str) -> str:
+        return ("Animate " if with_motion else "Re-plan ") + agents.title()
+
+    def _changed(self, settings, with_motion: bool) -> list:
+        """The agents edited since the current plan; [] (and `everyone` says why) when all must be planned."""
+        stored = json.loads(settings.plan_agents) if settings.plan_agents else None
+        now = self.digests
+        if stored is None or result_store.path_of(settings.plan_uid) is None:
+            self.everyone = "there was no plan to keep"
+        elif stored["scene"] != now["scene"]:
+            self.everyone = "more than agents changed (obstacles, terrain, settings or planner)"
+        elif set(stored["agents"]) != set(now["agents"]):
+            self.everyone = "agents were added, removed or renamed"
+        else:
+            changed = [a for a, digest in now["agents"].items() if stored["agents"][a] != digest]
+            if not changed and not with_motion:
+                raise NothingToDo("Re-plan Changed: no agent changed since the last plan")
+            return changed  # none changed: Animate follows the current plan
+        return []
+
+    def _lock_others(self, context, with_motion: bool, agents: str) -> list:
         settings = context.scene.trace_pace
-        self.only = selected_agents(context)
-        verb = "Animate Selected" if with_motion else "Re-plan Selected"
-        if not self.only:
-            raise WorkerError(f"{verb}: select the agents to plan again (or a waypoint, plan curve or rig of theirs)")
+        verb = self._verb(with_motion, agents)
         if with_motion and settings.motion == 'physics':
             raise WorkerError(f"{verb} needs Motion: Kinematic (physics simulates every body together: Animate "
                               "everyone)")
@@ -163,8 +207,12 @@ class _EngineOperator:
         return not context.window_manager.trace_pace_job.running
 
     def _start(self, context) -> bool:
+        agents = 'SELECTED' if self.selected_only else 'CHANGED' if self.changed_only else 'ALL'
         try:
-            self._job = _EngineJob(context, self.WITH_MOTION, self.selected_only)
+            self._job = _EngineJob(context, self.WITH_MOTION, agents)
+        except NothingToDo as e:
+            self.report({'INFO'}, str(e))
+            return False
         except (BlenderSceneError, WorkerError) as e:
             self.report({'ERROR'}, str(e))
             return False
@@ -189,11 +237,14 @@ class _EngineOperator:
                 return {'CANCELLED'}
             if job.reusable:
                 settings.plan_signature = job.signature
+            settings.plan_agents = json.dumps(job.digests)
             status = settings.physics_status
             text = f"{self.VERB}: {result.num_agents} agents"
             if job.only:
                 kept = result.num_agents - len(job.only)
                 text = f"{self.VERB}: {', '.join(job.only)} planned again, {kept} other agent{'s' * (kept != 1)} kept"
+            if job.everyone:
+                text += f" (everyone planned again: {job.everyone})"
             if job.reused_plan:
                 text += " (the current plan, not planned again)"
             if settings.bake_state == 'STALE':
@@ -262,6 +313,9 @@ class _EngineOperator:
 
 SELECTED_ONLY = BoolProperty(name="Selected Only", description="Plan (and animate) only the selected agents; the "
                              "others keep their current paths (and baked motion) and are avoided where they walk")
+CHANGED_ONLY = BoolProperty(name="Changed Only", description="Plan (and animate) only the agents edited since the "
+                            "current plan (their settings, waypoints or group); the others keep their paths (and "
+                            "baked motion). Everyone is planned when more than agents changed")
 
 
 # No 'REGISTER': Repeat Last / Adjust Last Operation would run the engine through `execute`, synchronously,
@@ -276,6 +330,7 @@ class CROWD_OT_plan(_EngineOperator, bpy.types.Operator):
                                                                           "Animate follows the new plan"),
                                      ('REMOVE', "Remove", "Delete the baked rigs")), default='KEEP')
     selected_only: SELECTED_ONLY
+    changed_only: CHANGED_ONLY
     WITH_MOTION = False
     VERB = "Plan"
 
@@ -286,6 +341,7 @@ class CROWD_OT_animate(_EngineOperator, bpy.types.Operator):
     bl_label = "Animate"
     bl_options = {'UNDO'}
     selected_only: SELECTED_ONLY
+    changed_only: CHANGED_ONLY
     WITH_MOTION = True
     VERB = "Animate"
 

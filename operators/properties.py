@@ -121,6 +121,8 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
     plan_uid: StringProperty(name="Current Plan", description="Id of the engine result the plan curves show")
     plan_signature: StringProperty(description="What the current plan was made from (scene and planner "
                                                "settings); Animate reuses the plan while it matches")
+    plan_agents: StringProperty(description="Per agent, what its plan was made from (JSON of jobs.agent_digests): "
+                                            "Re-plan Changed plans again the agents that differ")
     bake_state: EnumProperty(name="Baked Crowd", items=BAKE_STATES, default='NONE')
     bake_fingerprint: StringProperty(description="The baked rigs, actions and frame range as baked: while "
                                                  "they match, export takes the engine's fast path")

@@ -24,9 +24,13 @@ class CROWD_PT_main(_CrowdPanel, bpy.types.Panel):
         row = layout.row(align=True)
         row.operator("crowd.plan", icon='CURVE_PATH')
         row.operator("crowd.animate", icon='ARMATURE_DATA')
-        row = layout.row(align=True)  # iteration: the selected agents only, the others kept where they walk
+        # iteration: the selected or the edited agents only, the others kept where they walk
+        row = layout.row(align=True)
         row.operator("crowd.plan", text="Re-plan Selected", icon='RESTRICT_SELECT_OFF').selected_only = True
         row.operator("crowd.animate", text="Animate Selected", icon='RESTRICT_SELECT_OFF').selected_only = True
+        row = layout.row(align=True)
+        row.operator("crowd.plan", text="Re-plan Changed", icon='GREASEPENCIL').changed_only = True
+        row.operator("crowd.animate", text="Animate Changed", icon='GREASEPENCIL').changed_only = True
         if state.running:
             if hasattr(layout, "progress"):
                 layout.progress(factor=state.progress, text=state.message)

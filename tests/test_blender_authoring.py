@@ -216,8 +216,8 @@ scene.trace_pace.bake_state = 'STALE'
 stale_log = []
 sidebar.CROWD_PT_main.draw(types.SimpleNamespace(layout=Layout(stale_log)), bpy.context)
 assert ("label", "Baked crowd is out of date") in stale_log
-# (Animate, Animate Selected, Animate Again)
-assert stale_log.count(("operator", "crowd.animate")) == 3 and stale_log.count(("operator", "crowd.clear")) == 2
+# (Animate, Animate Selected, Animate Changed, Animate Again)
+assert stale_log.count(("operator", "crowd.animate")) == 4 and stale_log.count(("operator", "crowd.clear")) == 2
 scene.trace_pace.bake_state = 'NONE'
 bpy.context.window_manager.trace_pace_job.running = True
 

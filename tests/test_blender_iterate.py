@@ -1,5 +1,7 @@
 """Iteration on a shot (issue 13): Re-plan / Animate Selected keep the other agents, their paths and their rigs;
 driven as an artist would with bpy 5.0.1 (background mode)."""
+import re
+
 from blender_session import run_bpy
 
 CROSSING = '''
@@ -87,3 +89,37 @@ assert WorkerJob.described(SimpleNamespace(message=message, eta=12.4)) == messag
 assert WorkerJob.described(SimpleNamespace(message=message, eta=None)) == message
 print("OK")
 ''', tmp_path)
+
+
+def test_replan_changed_plans_only_the_edited_agents(tmp_path):
+    out = run_bpy(CROSSING + '''
+print("-- first")
+assert bpy.ops.crowd.plan(changed_only=True) == {'FINISHED'}   # no plan yet: everyone
+before = result("plan_uid")
+uid = settings.plan_uid
+print("-- unchanged")
+assert bpy.ops.crowd.plan(changed_only=True) == {'CANCELLED'} and settings.plan_uid == uid
+(wp,) = crowd_objects.waypoints_of(b, scene)
+wp.location = (0.0, 5.0, 0.0)            # only b's waypoint is edited; nothing is selected
+select_only()
+print("-- edited")
+assert bpy.ops.crowd.plan(changed_only=True) == {'FINISHED'}
+after = result("plan_uid")
+assert after.plan_positions[[0, 2]].tobytes() == before.plan_positions[[0, 2]].tobytes()
+assert np.linalg.norm(after.plan_positions[1, -1] - [0.0, 5.0]) < 0.3
+assert np.linalg.norm(after.plan_positions[1] - after.plan_positions[0], axis=-1).min() >= 0.58
+print("-- animate")
+assert bpy.ops.crowd.animate(changed_only=True) == {'FINISHED'}   # nothing changed since: the plan is followed
+assert result().plan_positions.tobytes() == after.plan_positions.tobytes()
+c.trace_pace.speed = 0.8                 # an agent's own setting counts as an edit
+settings.social_distance = 0.5           # and so does a scene setting, for everyone
+print("-- scene")
+assert bpy.ops.crowd.plan(changed_only=True) == {'FINISHED'}
+print("END")
+''', tmp_path, timeout=240)
+    first, unchanged, edited, animate, scene = re.split(r"(?m)^-- ", out.split("END")[0])[1:]
+    assert "everyone planned again: there was no plan to keep" in first, first
+    assert "no agent changed since the last plan" in unchanged, unchanged
+    assert "Agent.001 planned again, 2 other agents kept" in edited, edited
+    assert "(the current plan, not planned again)" in animate, animate
+    assert "everyone planned again: more than agents changed" in scene, scene

@@ -90,7 +90,7 @@ def stand_in(op_class):
     class StandIn(jobs._EngineOperator):
         WITH_MOTION = op_class.WITH_MOTION
         VERB = op_class.VERB
-        selected_only = False
+        selected_only = changed_only = False
 
         def __init__(self):
             self.reports = []
