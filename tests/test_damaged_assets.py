@@ -225,3 +225,13 @@ def test_trace_export_records_its_files_in_the_manifest(bundled_copy, tmp_path):
     trainer.export()
     make_planner("trace", {"weights": str(bundled_copy / "trace" / "trace.pt")})
     assert assets_check.check_all(bundled_copy) == []
+
+
+def test_the_assets_command_checks_and_updates(bundled_copy, capsys):
+    from trace_pace_addon import cli
+    assert cli.main(["assets", "--check"]) == 0
+    _flip_bits(bundled_copy / "pace" / "value.pt")
+    assert cli.main(["assets", "--check"]) == 1
+    assert "pace/value.pt" in capsys.readouterr().out
+    assert cli.main(["assets", "--update-checksums"]) == 0  # the user changed it on purpose
+    assert cli.main(["assets", "--check"]) == 0

@@ -119,7 +119,8 @@ def update_checksums(folder=None, root: Optional[Path] = None) -> Optional[Path]
 
 
 def check_all(root: Optional[Path] = None) -> list[str]:
-    """One line per problem: a covered file that is damaged or unlisted, or a listed file that is missing."""
+    """One line per covered file that is damaged or unlisted. A listed file that is absent is no problem: the
+    extension zip leaves out the models the add-on cannot select."""
     root = Path(root or ASSETS).resolve()
     problems = []
     for f in bundled_files(root):
@@ -127,8 +128,6 @@ def check_all(root: Optional[Path] = None) -> list[str]:
             verify_asset(f, root)
         except DamagedAsset as e:
             problems.append(str(e))
-    problems += [f"{root.name}/{name}: listed in {MANIFEST} but missing" for name in read_manifest(root)
-                 if not (root / name).is_file()]
     return problems
 
 
@@ -145,5 +144,5 @@ def main(argv: Optional[list[str]] = None) -> int:
         print(f"wrote {manifest} ({len(read_manifest())} files)")
         return 0
     problems = check_all()
-    print("\n".join(problems) if problems else f"all {len(read_manifest())} bundled files match {MANIFEST}")
+    print("\n".join(problems) if problems else f"all {len(bundled_files(ASSETS))} bundled files match {MANIFEST}")
     return 1 if problems else 0
