@@ -117,5 +117,6 @@ def test_worker_only_and_cli_from_result_only(tmp_path, capsys):
     assert cli_main(["plan", str(tmp_path / "s1.json"), "--from-result", str(tmp_path / "r0.npz"), "--only", "b",
                      "--out", str(tmp_path / "r2.npz")]) == 0
     assert CrowdResult.load(tmp_path / "r2.npz").plan_positions.tobytes() == r1.plan_positions.tobytes()
+    assert "planned again: b; the other agents kept from" in capsys.readouterr().out
     assert cli_main(["plan", str(tmp_path / "s1.json"), "--only", "b", "--out", str(tmp_path / "r3.npz")]) == 2
     assert "--only and --from-result go together" in capsys.readouterr().err

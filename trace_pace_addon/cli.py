@@ -130,8 +130,10 @@ def _cmd_plan(args, motion: Optional[str]) -> int:
         from .locked import replan
         from .result import CrowdResult
         from .worker import parse_ids
-        result = replan(scene, CrowdResult.load(args.from_result), parse_ids(args.only, scene.agent_ids), args.planner,
-                        motion or "none", _progress(), planner_options(args) or None)
+        only = parse_ids(args.only, scene.agent_ids)
+        result = replan(scene, CrowdResult.load(args.from_result), only, args.planner, motion or "none", _progress(),
+                        planner_options(args) or None)
+        print(f"planned again: {', '.join(only)}; the other agents kept from {args.from_result}")
     else:
         result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args),
                               policy=getattr(args, "policy", None))
