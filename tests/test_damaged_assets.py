@@ -235,3 +235,16 @@ def test_the_assets_command_checks_and_updates(bundled_copy, capsys):
     assert "pace/value.pt" in capsys.readouterr().out
     assert cli.main(["assets", "--update-checksums"]) == 0  # the user changed it on purpose
     assert cli.main(["assets", "--check"]) == 0
+
+
+def test_pace_value_training_records_its_file_in_the_manifest(bundled_copy):
+    """`train pace-value --out assets/pace/value.pt` rewrites value.pt; it must load afterwards."""
+    from trace_pace_addon.pace import value
+
+    out = bundled_copy / "pace" / "value.pt"
+    before = assets_check.file_digest(out)
+    assert value.main(["--policy", str(bundled_copy / "pace" / "tracker.pt"), "--out", str(out),
+                       "--steps", "260", "--envs", "2", "--terrain-tiles", "0"]) == 0
+    assert assets_check.file_digest(out) != before
+    load_value(out)
+    assert assets_check.check_all(bundled_copy) == []

@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 import torch
 
+from trace_pace_addon.pace import value
 from trace_pace_addon.pace.value import CUT, FAILED, GAMMA, TaskValue, ValueGuidance, discounted
 from trace_pace_addon.terrain import Heightfield
 from trace_pace_addon.trace.guidance import Plans
@@ -52,3 +53,9 @@ def test_value_guidance_is_differentiable_in_the_plan_and_the_terrain(tmp_path):
     a = flat(_plans(heading=0.0))
     b = flat(_plans(heading=1.0))
     torch.testing.assert_close(a, b, atol=1e-5, rtol=0)
+
+
+def test_value_training_refuses_too_short_a_collection(tmp_path):
+    with pytest.raises(SystemExit, match="--steps above"):
+        value.main(["--out", str(tmp_path / "v.pt"), "--steps", "20", "--envs", "2", "--terrain-tiles", "0"])
+    assert not (tmp_path / "v.pt").exists()

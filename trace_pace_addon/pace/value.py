@@ -137,6 +137,7 @@ def collect(policy_path, steps: int, envs: int, terrain_tiles: int, seed: int):
     return np.stack(feats), np.stack(rewards), np.stack(ends)
 
 
+MIN_SAMPLES = 100  # trustworthy returns needed to fit and hold out anything
 FAILED, CUT = 1, 2  # how an episode ended at a step: the body failed (the return is exact), or a time limit
 
 
@@ -190,6 +191,9 @@ def main(argv=None) -> int:
     feats, rewards, ends = collect(args.policy, args.steps, args.envs, args.terrain_tiles, args.seed)
     targets, valid = discounted(rewards, ends)
     x, y = feats[valid], targets[valid]
+    if len(x) < MIN_SAMPLES:
+        raise SystemExit(f"train pace-value: only {len(x)} returns with enough future seen; use --steps above "
+                         f"{int(2 / (1 - GAMMA))} (a return needs that many steps after it)")
     value, held_mse = fit(x, y)
     baseline = float(np.mean((y - y.mean()) ** 2))
     out = Path(args.out)
@@ -197,5 +201,7 @@ def main(argv=None) -> int:
     info = {"samples": int(len(x)), "held_out_mse": held_mse, "constant_mse": baseline, "gamma": GAMMA,
             "minutes": round((time.time() - start) / 60, 1), "command": "train pace-value " + " ".join(argv or [])}
     torch.save({"model": value.state_dict(), "hidden": list(value.hidden), "info": json.dumps(info)}, out)
+    from ..assets_check import update_checksums
+    update_checksums(out.parent)  # a value written into assets/ passes verify_asset on load
     print(json.dumps(info))
     return 0
