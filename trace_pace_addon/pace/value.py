@@ -137,7 +137,7 @@ def collect(policy_path, steps: int, envs: int, terrain_tiles: int, seed: int):
     return np.stack(feats), np.stack(rewards), np.stack(ends)
 
 
-MIN_SAMPLES = 100  # trustworthy returns needed to fit and hold out anything
+MIN_SAMPLES = 50  # trustworthy returns needed to fit and hold some out
 FAILED, CUT = 1, 2  # how an episode ended at a step: the body failed (the return is exact), or a time limit
 
 
