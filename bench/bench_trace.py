@@ -1,24 +1,29 @@
 """TRACE planning speed: a 20-agent scene, 20 samples per agent, waypoint + obstacle + agent guidance.
 
 Prints wall time and peak memory (RSS) per setting, each in a fresh subprocess so peaks do not mix:
-the bundled model with the faithful 100-step sampler and the fast strided one, and the faithful
-architecture (ResNet-18 map branch, base-32 U-Net; random weights, timing only) at both step counts.
+the bundled model with the faithful 100-step sampler and the fast strided ones (the solvers of
+`trace.sampler`), the whole 20 s scene (9 plans, replanning every 2 s), and the faithful architecture
+(ResNet-18 map branch, base-32 U-Net; random weights, timing only). The load average is printed at the
+start and end: times measured while the machine is busy are upper bounds.
 
-    python bench/bench_trace.py [--threads 2] [--steps-fast 10] [--repeat 2] [--all]
+    python bench/bench_trace.py [--threads 2] [--steps-fast 10] [--repeat 2] [--all] [--only NAME,...]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+SAMPLER_FIELDS = ("solver", "eta", "guidance_scale")  # trace.sampler.SamplerOptions fields a setting may set
 
 
-def bench_scene():
+def bench_scene(duration: float = 5.2):
+    """Two crossing streams of 10 agents and two obstacles; 5.2 s = one plan, longer = replanning every 2 s."""
     import numpy as np
     from trace_pace_addon.scene import CrowdScene
 
@@ -33,7 +38,7 @@ def bench_scene():
                        "waypoints": [{"position": [x1, float(y + rng.uniform(-2, 2))]}]})
     obstacles = [{"polygon": [[-1.5, -1.0], [1.5, -1.0], [1.5, 1.0], [-1.5, 1.0]]},
                  {"polygon": [[3.0, 4.0], [5.0, 4.0], [4.0, 6.0]]}]
-    return CrowdScene.from_dict({"version": 1, "duration": 5.2, "seed": 0, "agents": agents, "obstacles": obstacles})
+    return CrowdScene.from_dict({"version": 1, "duration": duration, "seed": 0, "agents": agents, "obstacles": obstacles})
 
 
 def run_one(setting: dict) -> dict:
@@ -41,8 +46,12 @@ def run_one(setting: dict) -> dict:
     import resource
     import tempfile
 
+    from dataclasses import replace
+
     import torch
-    from trace_pace_addon.pipeline import plan
+    from trace_pace_addon.loop import run
+    from trace_pace_addon.pipeline import make_planner
+    from trace_pace_addon.plan_follower import PlanFollower
 
     torch.set_num_threads(setting["threads"])
     weights = setting.get("weights")
@@ -56,14 +65,21 @@ def run_one(setting: dict) -> dict:
         torch.save(TraceModel(cfg.model, Normaliser.from_lists(cfg.norm_add, cfg.norm_div)).state_dict(), tmp / "trace.pt")
         cfg.to_json(tmp / "config.json")
         weights = tmp / "trace.pt"
-    scene = bench_scene()
+    scene = bench_scene(setting.get("duration", 5.2))
     options = {"samples": 20, "steps": setting["steps"], "guidance_mode": setting.get("mode", "clean"),
                "through_denoiser": setting.get("through_denoiser", True), "selection": setting.get("selection", "joint")}
-    plan(scene, "trace", planner_options={**options, "weights": weights, "steps": 2})  # warm-up (model load, allocator)
+    sampler = {k: setting[k] for k in SAMPLER_FIELDS if k in setting}
+
+    def plan_once(scene, **extra):
+        planner = make_planner("trace", {**options, "weights": weights, **extra})
+        planner.options = replace(planner.options, **sampler)  # sampler fields the planner options do not name
+        return run(scene, planner, PlanFollower())
+
+    plan_once(bench_scene(), steps=2)  # warm-up (model load, allocator)
     times = []
     for _ in range(setting["repeat"]):
         t0 = time.perf_counter()
-        pos = plan(scene, "trace", planner_options={**options, "weights": weights}).plan_positions
+        pos = plan_once(scene).plan_positions
         times.append(time.perf_counter() - t0)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {**setting, "seconds": min(times), "all_seconds": times, "peak_rss_mb": peak_mb, "shape": list(pos.shape)}
@@ -76,6 +92,7 @@ def main(argv=None) -> int:
     p.add_argument("--repeat", type=int, default=2)
     p.add_argument("--skip-faithful-architecture", action="store_true")
     p.add_argument("--all", action="store_true", help="also the faithful architecture at 100 steps (minutes)")
+    p.add_argument("--only", help="comma-separated setting names to run (default: all)")
     p.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one JSON setting in this process
     args = p.parse_args(argv)
     if args.one:
@@ -86,17 +103,21 @@ def main(argv=None) -> int:
                 {"name": "bundled, fast, x0 gradient", "steps": args.steps_fast, "through_denoiser": False},
                 {"name": "bundled, fastest", "steps": 5},
                 {"name": "bundled, fastest, x0 gradient", "steps": 5, "through_denoiser": False},
-                {"name": "bundled, faithful 100 steps", "steps": 100, "repeat": 1}]
+                {"name": "bundled, faithful 100 steps", "steps": 100, "repeat": 1},
+                {"name": "whole 20 s scene, fast", "steps": args.steps_fast, "duration": 20.0, "repeat": 1},
+                {"name": "whole 20 s scene, 1 thread", "steps": args.steps_fast, "duration": 20.0, "repeat": 1,
+                 "threads": 1}]
     if not args.skip_faithful_architecture:
         settings.append({"name": "faithful architecture, fast", "steps": args.steps_fast, "faithful_architecture": True,
                          "repeat": 1})
         if args.all:
             settings.append({"name": "faithful architecture, 100 steps", "steps": 100, "faithful_architecture": True,
                              "repeat": 1})
-    with open("/proc/loadavg") as f:
-        load = f.read().split()[0]
+    if args.only:
+        wanted = {n.strip() for n in args.only.split(",")}
+        settings = [s for s in settings if s["name"] in wanted]
     print(f"TRACE plan: 20 agents x 20 samples, waypoint + obstacle + agent guidance, {args.threads} threads, "
-          f"load average at start {load}")
+          f"load average at start {os.getloadavg()[0]:.2f}")
     for s in settings:
         s = {"threads": args.threads, "repeat": args.repeat, **s}
         out = subprocess.run([sys.executable, __file__, "--one", json.dumps(s)], capture_output=True, text=True, cwd=REPO)
@@ -104,8 +125,9 @@ def main(argv=None) -> int:
             print(f"{s['name']}: failed\n{out.stderr[-2000:]}")
             continue
         r = json.loads(out.stdout.strip().splitlines()[-1])
-        print(f"{r['name']:34s} steps {r['steps']:3d}: {r['seconds']:7.2f} s per scene "
-              f"({r['seconds'] / 20:.3f} s per agent), peak RSS {r['peak_rss_mb']:.0f} MB", flush=True)
+        print(f"{r['name']:34s} steps {r['steps']:3d}, {r['threads']} thread(s): {r['seconds']:7.2f} s per scene "
+              f"({r['seconds'] / 20:.3f} s per agent), peak RSS {r['peak_rss_mb']:.0f} MB, "
+              f"load average {os.getloadavg()[0]:.2f}", flush=True)
     return 0
 
 

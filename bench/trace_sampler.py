@@ -46,18 +46,22 @@ class Setting:
     solver: str
     steps: int
     eta: float
+    guidance_scale: float
+    through_denoiser: bool
 
     @classmethod
     def parse(cls, text: str) -> "Setting":
-        parts = text.split(":")
-        solver, steps = parts[0], int(parts[1])
-        eta = float(parts[2]) if len(parts) > 2 else 1.0
-        return cls(solver, steps, eta)
+        """solver:steps[:eta[:guidance_scale[:x0]]], e.g. ddpm:10, ddim:10:0:0.5:x0 (x0 = the clean-guidance
+        gradient on x0 only, no pass back through the network)"""
+        parts = text.split(":") + [None] * 5
+        return cls(parts[0], int(parts[1]), float(parts[2] or 1.0), float(parts[3] or 1.0), parts[4] != "x0")
 
     @property
     def label(self) -> str:
         eta = "" if self.solver == "ddpm" else f", eta {self.eta:g}"
-        return f"{self.solver}{eta}, {self.steps} steps"
+        scale = f", guidance x {self.guidance_scale:g}" if self.guidance_scale != 1 else ""
+        x0 = ", x0-only gradient" if not self.through_denoiser else ""
+        return f"{self.solver}{eta}, {self.steps} steps{scale}{x0}"
 
 
 def spread(samples: list[np.ndarray]) -> float:
@@ -73,7 +77,8 @@ def measure(model, cfg, scenes, setting: Setting, modes: list[str], args) -> dic
     schedule = Schedule.from_config(cfg.diffusion, setting.steps)
     weights = E.guidance_weights(args.guidance_weights, setting.steps)
     opts = SamplerOptions(samples=args.samples, steps=setting.steps, solver=setting.solver, eta=setting.eta,
-                          noisy_scale=args.noisy_scale)
+                          noisy_scale=args.noisy_scale, noisy_factor=args.noisy_factor, guidance_scale=setting.guidance_scale,
+                          through_denoiser=setting.through_denoiser)
     quiet = Progress()
     out = {}
     free = E.run_row(model, schedule, scenes, set(), "none", opts, weights, args.seed, quiet)
@@ -110,7 +115,9 @@ def main(argv=None) -> int:
     p.add_argument("--samples", type=int, default=20)
     p.add_argument("--settings", default="ddpm:10,ddpm:100")
     p.add_argument("--rows", default="clean", help="comma-separated: clean,noisy,filter")
-    p.add_argument("--noisy-scale", default="x0", choices=("x0", "variance", "none"))
+    p.add_argument("--noisy-scale", default="x0", choices=("x0", "variance", "none"),
+                   help="noisy guidance step (SamplerOptions.noisy_scale); the released code: none")
+    p.add_argument("--noisy-factor", type=float, default=0.1, help="the released code: 1")
     p.add_argument("--weights")
     p.add_argument("--cache", default=str(REPO / "cache" / "samples_orca_maps_test.npz"))
     p.add_argument("--guidance-weights")

@@ -67,16 +67,31 @@ def test_clean_and_noisy_guidance_pull_plans_to_the_waypoint():
     model.denoiser = PassThrough()
     goal = torch.tensor([[2.0, 2.0], [5.0, -2.0], [6.0, 2.5]])
     obj = [G.Objective("waypoint", 3e4, lambda p: G.waypoint_any_time(p.positions, goal))]
+    reference = {"solver": "ddpm", "guidance_scale": 1.0}
+    released_noisy = {**reference, "mode": "noisy", "noisy_scale": "none", "noisy_factor": 1.0}
+    settings = {"none": {"mode": "none"}, "filter": {"mode": "filter"}, "clean": {"mode": "clean", **reference},
+                "clean x0": {"mode": "clean", "through_denoiser": False, **reference}, "noisy released": released_noisy,
+                "clean fast": {"mode": "clean"}, "noisy": {"mode": "noisy"}}
     err = {}
-    for mode, through in (("none", True), ("filter", True), ("clean", True), ("clean", False), ("noisy", True)):
-        opts = SamplerOptions(samples=6, steps=10, mode=mode, through_denoiser=through)
-        r = sample(model, sch, ctx, obj, opts, seed=0)
+    for name, kw in settings.items():
+        r = sample(model, sch, ctx, obj, SamplerOptions(samples=6, steps=10, **kw), seed=0)
         best, _ = r.best()
-        err[mode, through] = np.linalg.norm(best - goal.numpy()[:, None], axis=-1).min(1).mean()
+        err[name] = np.linalg.norm(best - goal.numpy()[:, None], axis=-1).min(1).mean()
         assert set(r.losses) == {"waypoint"} and r.losses["waypoint"].shape == (3, 6)
-    none = err["none", True]
-    assert err["filter", True] < none
-    assert max(err["clean", True], err["clean", False], err["noisy", True]) < 0.6 * none
+    none = err["none"]
+    assert err["filter"] < none
+    assert max(err["clean"], err["clean x0"], err["noisy released"], err["clean fast"]) < 0.6 * none
+    # the noisy step now moves the mean as far as a tenth of clean guidance would: still a pull, smaller
+    assert err["noisy released"] < err["noisy"] < 0.9 * none
+
+
+def test_auto_options_are_the_reference_at_k_steps_and_the_fast_sampler_below():
+    opts = SamplerOptions()
+    assert opts.resolved(100, 100).solver == "ddpm" and opts.resolved(100, 100).guidance_scale == 1.0
+    fast = opts.resolved(10, 100)
+    assert (fast.solver, fast.eta, fast.guidance_scale) == ("ddim", 0.5, 0.5)
+    assert SamplerOptions(solver="ddim").resolved(10, 100).eta == 1.0  # a named solver keeps its own default
+    assert SamplerOptions(guidance_scale=2.0).resolved(10, 100).guidance_scale == 2.0
 
 
 def test_progress_is_reported_and_cancel_propagates():

@@ -6,8 +6,9 @@ at the posterior mean), "filter" (no gradients, only the choice of sample), "non
 """
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Optional, Sequence
 
 import numpy as np
@@ -23,6 +24,9 @@ from .model import TraceModel
 MODES = ("clean", "noisy", "filter", "none")
 SELECTIONS = ("scene", "joint")
 NOISY_SCALES = ("x0", "variance", "none")
+# the sampler below the training schedule's K steps (measured against the 100-step reference on the same
+# scenes, docs/results/trace_sampler.md): DDIM with half the DDPM noise, half the guidance step
+FEW_STEPS = {"solver": "ddim", "eta": 0.5, "guidance_scale": 0.5}
 CHUNKS = 4  # fixed blocks of the batch for the network passes: up to 4 threads, results independent of them
 SCENE_WIDE = ("agent_avoidance", "social_groups")  # losses that couple agents: one sample index per scene
 
@@ -40,18 +44,33 @@ class SamplerOptions:
     # there, then let each agent take its own sample while the scene's total loss falls (joint_selection)
     selection: str = "scene"
     # the update between denoising steps (diffusion.Stepper): "ddpm" = respaced DDPM ancestral sampling
-    # (the reference), "ddim" (stochasticity eta; 1 = ddpm), "dpm2m" = DPM-Solver++(2M) (eta > 0: SDE)
-    solver: str = "ddpm"
-    eta: float = 1.0
-    # noisy guidance: the gradient at the mean times "x0" = the step's x0 coefficient (moves the mean as
-    # far as clean guidance would), "variance" = the step's variance (classifier guidance), "none" = unscaled
-    # (the released code; with the clean-guidance weights it overshoots: docs/results/trace_sampler.md)
+    # (the reference), "ddim" (stochasticity eta; 1 = ddpm), "dpm2m" = DPM-Solver++(2M) (eta > 0: SDE);
+    # "auto": the reference at the training schedule's K steps, FEW_STEPS below it
+    solver: str = "auto"
+    eta: Optional[float] = None  # None: the solver's default (FEW_STEPS, or 1)
+    # clean guidance: the gradient's multiplier per denoising step (1 = the reference's one gradient step;
+    # None: FEW_STEPS below K steps, 1 at K)
+    guidance_scale: Optional[float] = None
+    # noisy guidance: the gradient at the mean times noisy_factor times "x0" = the step's x0 coefficient
+    # (how far clean guidance would move the mean), "variance" = the step's variance (classifier
+    # guidance), "none" = 1. The released code: "none" and factor 1, which overshoots with the
+    # clean-guidance weights (spread of the guided samples ~2 m; docs/results/trace_sampler.md)
     noisy_scale: str = "x0"
+    noisy_factor: float = 0.1
+
+    def resolved(self, steps: int, train_steps: int) -> "SamplerOptions":
+        """These options with "auto" / None replaced by what they mean for `steps` denoising steps of a
+        model trained with K = train_steps."""
+        fast = FEW_STEPS if steps < train_steps else {"solver": "ddpm", "eta": 1.0, "guidance_scale": 1.0}
+        solver = fast["solver"] if self.solver == "auto" else self.solver
+        eta = self.eta if self.eta is not None else (fast["eta"] if self.solver == "auto" else 1.0)
+        scale = fast["guidance_scale"] if self.guidance_scale is None else self.guidance_scale
+        return replace(self, solver=solver, eta=eta, guidance_scale=scale)
 
     def check(self) -> None:
-        if self.solver not in SOLVERS:
+        if self.solver not in SOLVERS + ("auto",):
             raise ValueError(f"solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        if not 0.0 <= self.eta <= 1.0:
+        if self.eta is not None and not 0.0 <= self.eta <= 1.0:
             raise ValueError(f"eta: must be in [0, 1], got {self.eta}")
         if self.noisy_scale not in NOISY_SCALES:
             raise ValueError(f"noisy_scale: expected one of {', '.join(NOISY_SCALES)}, got {self.noisy_scale!r}")
@@ -114,7 +133,7 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
     torch's thread count) share. With torch's own threading, float sums (GroupNorm's backward, the
     guidance losses' reductions) were split by thread count: 1 and 2 threads gave plans mm apart, which
     the sample choice and replanning amplified to metres (docs/results/trace_sampler.md)."""
-    workers = torch.get_num_threads() if workers is None else workers
+    workers = default_workers() if workers is None else workers
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -124,8 +143,17 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
         torch.set_num_threads(before)
 
 
+def default_workers() -> int:
+    """Threads for the network passes: torch's thread count, at most the cores this process may run on.
+    They are plain threads that each run whole blocks (every op single-threaded), so a busy machine slows
+    them in proportion instead of stalling torch's spin-waiting thread team (docs/results/trace_bench.md)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(torch.get_num_threads(), cores, CHUNKS))
+
+
 def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise, pool) -> SampleResult:
     options.check()
+    options = options.resolved(len(schedule.timesteps), schedule.train_steps)
     model.eval()
     n, s, horizon, dt = len(ctx.speed0), options.samples, model.cfg.horizon, model.cfg.dt
     gen = torch.Generator().manual_seed(seed)
@@ -175,12 +203,12 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
         if clean:  # the gradient of J on x0, taken through the denoiser w.r.t. x_t (or on x0 only), off x0
             grad = _loss_gradient(objectives, plans, x0)
             if grad is not None:
-                x0 = x0 - (through_denoiser(x_blocks, x0_blocks, grad) if through else grad)
+                x0 = x0 - options.guidance_scale * (through_denoiser(x_blocks, x0_blocks, grad) if through else grad)
         mean, std = stepper.step(x0, x, i)
         if guide and options.mode == "noisy" and i > 0:
             grad = _loss_gradient(objectives, plans, mean)
             if grad is not None:
-                mean = mean - _noisy_scale(options.noisy_scale, stepper, std, i) * grad
+                mean = mean - options.noisy_factor * _noisy_scale(options.noisy_scale, stepper, std, i) * grad
         x = mean + std * torch.randn(x.shape, generator=gen) if i > 0 and std > 0 else mean
         progress.report((k + 1) / total, f"denoising step {k + 1}/{total}")
 
