@@ -55,13 +55,13 @@ def draw_plans(context, result: CrowdResult) -> list:
 
 def bake_arrays(result: CrowdResult) -> dict:
     """What `bake.bake_crowd` needs, from a result the worker prepared with --bodies."""
-    m, x = result.motion, result.extras
+    m, b = result.motion, result.bodies
     data = {"agent_ids": result.agent_ids, "fps": m["fps"], "root_positions": m["root_positions"],
-            "joint_quaternions": m["joint_quaternions"], "rest_joints": x["bake_rest_joints"],
+            "joint_quaternions": m["joint_quaternions"], "rest_joints": b.rest_joints,
             "body_shapes": m["body_shapes"]}
-    if "bake_body_vertices" in x:
-        data.update(body_vertices=x["bake_body_vertices"], body_faces=x["bake_body_faces"],
-                    body_joint_indices=x["bake_body_joint_indices"], body_joint_weights=x["bake_body_joint_weights"])
+    if b.has_mesh:
+        data.update(body_vertices=b.vertices, body_faces=b.faces, body_joint_indices=b.joint_indices,
+                    body_joint_weights=b.joint_weights)
     return data
 
 
@@ -86,7 +86,7 @@ def apply_result(context, path: str, move: bool = False, stale_bake: str = 'KEEP
     crowd's motion), only those agents' rigs are baked again.
     """
     result = CrowdResult.load(path)
-    if result.has_motion and "bake_rest_joints" not in result.extras:
+    if result.has_motion and result.bodies is None:
         raise ValueError(f"{path}: has no bake data (the engine adds it with --bodies)")
     scene = context.scene
     settings = scene.trace_pace

@@ -49,7 +49,7 @@ class CROWD_OT_apply_result(bpy.types.Operator):
         try:
             result = CrowdResult.load(src)
             move = False
-            if result.has_motion and "bake_rest_joints" not in result.extras:
+            if result.has_motion and result.bodies is None:
                 prepared = folder / "prepared.npz"
                 _run_worker(context, ["--from-result", src, "--out", prepared, "--bodies"])
                 src, move = prepared, True

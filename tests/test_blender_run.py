@@ -162,6 +162,25 @@ assert not any(o.trace_pace.role in ('PLAN', 'BAKED') for o in bpy.data.objects)
 assert len(bpy.data.armatures) == 0 and len(bpy.data.actions) == 0
 assert bpy.ops.crowd.apply_result(filepath=str(plain)) == {'FINISHED'}
 assert len([o for o in bpy.data.objects if o.type == 'ARMATURE']) == 3 and len(plan_objects()) == 3
+
+# A result kept from before version 3 (its bodies as extras `bake_*`) bakes the same rigs and bodies, with no
+# worker run to prepare it (apply_result refuses a result without bodies).
+from bl_ext.user_default.trace_pace.operators import apply_result
+assert res.bodies is not None and res.bodies.has_mesh
+with np.load(res.save(Path("v3.npz").resolve())) as z:
+    arrays = dict(z)
+old_names = {"rest_joints": "bake_rest_joints", "vertices": "bake_body_vertices", "faces": "bake_body_faces",
+             "joint_indices": "bake_body_joint_indices", "joint_weights": "bake_body_joint_weights"}
+for key, name in old_names.items():
+    arrays[f"extra_{name}"] = arrays.pop(f"bodies_{key}")
+arrays["version"] = np.int64(2)
+np.savez_compressed("v2.npz", **arrays)
+apply_result.apply_result(bpy.context, str(Path("v2.npz").resolve()))
+body = bpy.data.objects[f"{a.name} body"]
+assert np.allclose(np.array([v.co for v in body.data.vertices]), res.bodies.vertices[i], atol=1e-6)
+scene.frame_set(scene.frame_start + 30)
+rig = bpy.data.objects[f"{a.name} rig"]
+assert np.allclose(np.array(rig.matrix_world @ rig.pose.bones["pelvis"].head), pelvis, atol=1e-6)
 print("OK")
 ''', tmp_path, timeout=180)
     from pxr import Usd, UsdSkel

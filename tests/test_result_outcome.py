@@ -34,11 +34,11 @@ def full_result(n=2, t=6):
                           [rng.normal(size=(n, 5)), rng.normal(size=(n, 3))]))
 
 
-def test_version_2_round_trip_keeps_every_part_as_plain_arrays(tmp_path):
+def test_round_trip_keeps_every_part_as_plain_arrays(tmp_path):
     r = full_result()
     path = r.save(tmp_path / "r.npz")
     with np.load(path, allow_pickle=False) as z:
-        assert int(z["version"]) == RESULT_VERSION == 2
+        assert int(z["version"]) == RESULT_VERSION == 3
         assert z["event_kind"].dtype.kind == "i" and z["waypoint_reached_times"].dtype.kind == "f"
         assert list(z["event_kind_names"]) == list(EVENT_KINDS) + ["slipped"]  # unknown kinds get later codes
         assert z["plans_positions"].shape == (2, 2, 5, 2)
@@ -61,7 +61,7 @@ def test_version_2_round_trip_keeps_every_part_as_plain_arrays(tmp_path):
     np.testing.assert_allclose(p.positions[1, :, :3], r.plans.positions[1, :, :3])
     assert np.isnan(p.positions[1, :, 3:]).all()  # padding after a shorter plan
     np.testing.assert_array_equal(again.extras["physics_fell"], [0, 1])
-    assert again.version == 2
+    assert again.version == 3
 
 
 def test_a_version_1_file_still_loads_without_the_new_parts():
@@ -73,7 +73,9 @@ def test_a_version_1_file_still_loads_without_the_new_parts():
     assert r.version == 1 and r.agent_ids == ["p", "q"] and r.planner == "orca" and r.seed == 3
     assert r.waypoints is None and r.events is None and r.plans is None and r.planned_positions is None
     np.testing.assert_array_equal(r.executed_positions, r.plan_positions)
-    assert r.bake_data()["rest_joints"].shape == (2, 24, 3) and "trace_chosen_sample" in r.extras
+    # its bake extra (rest joints only, no body mesh) becomes the bodies; other extras stay extras
+    assert r.bodies.rest_joints.shape == (2, 24, 3) and not r.bodies.has_mesh
+    assert set(r.extras) == {"trace_chosen_sample"}
 
 
 def test_an_unknown_version_and_a_partial_part_are_refused_by_name(tmp_path):
@@ -107,11 +109,6 @@ def test_an_unknown_version_and_a_partial_part_are_refused_by_name(tmp_path):
     (lambda r: r.plans.positions.__setitem__((1, 0, 1, 0), np.nan), "plans_positions"),
     (lambda r: setattr(r.plans, "headings", np.zeros((2, 2, 4))), "plans_headings"),
     (lambda r: setattr(r, "events", [("fell", 0.1)]), "events"),
-    (lambda r: r.extras.update(bake_rest_joints=np.zeros((3, 24, 3))), "bake_rest_joints"),
-    (lambda r: r.extras.update(bake_body_vertices=np.zeros((2, 7, 3)), bake_body_joint_weights=np.zeros((6, 4))),
-     "bake_body_joint_weights"),
-    (lambda r: r.extras.update(bake_body_vertices=np.zeros((2, 7, 3)), bake_body_faces=np.array([[0, 1, 7]])),
-     "bake_body_faces"),
 ])
 def test_validation_names_the_bad_key(change, key):
     r = full_result()

@@ -50,16 +50,22 @@ def test_plan_animate_bodies_usd(tmp_path):
     result = CrowdResult.load(tmp_path / "r.npz")
     assert result.agent_ids == ["a", "b"] and result.has_motion
     n, f = result.motion["root_positions"].shape[:2]
-    x = result.extras
-    assert x["bake_rest_joints"].shape == (2, 24, 3)
-    assert x["bake_body_vertices"].shape[0] == 2 and x["bake_body_vertices"].shape[2] == 3
-    assert x["bake_body_joint_indices"].max() < 24 and x["bake_body_faces"].max() < x["bake_body_vertices"].shape[1]
-    assert np.allclose(x["bake_body_joint_weights"].sum(axis=1), 1.0, atol=1e-5)
+    b = result.bodies
+    assert b.rest_joints.shape == (2, 24, 3) and b.has_mesh
+    assert b.vertices.shape[0] == 2 and b.vertices.shape[2] == 3
+    assert np.allclose(b.joint_weights.sum(axis=1), 1.0, atol=1e-5)
+    assert not [k for k in result.extras if k.startswith("bake_")]  # typed, not an untyped extra
+    # each agent's own body: the engine's rest skeleton and mesh of its body shape
+    from trace_pace_addon.motion.body import BodyShape, body_mesh, rest_joint_positions
+    shape = BodyShape.from_array(result.motion["body_shapes"][1])
+    np.testing.assert_allclose(b.rest_joints[1], rest_joint_positions(shape), atol=1e-6)
+    np.testing.assert_allclose(b.vertices[1], body_mesh(shape)[0], atol=1e-6)
     assert "SkelAnimation" in (tmp_path / "c.usda").read_text()
 
     # USD from an existing result, no re-planning.
     code, lines = _worker("--from-result", "r.npz", "--out", "again.npz", "--usd", "d.usdc", cwd=tmp_path)
     assert code == 0 and (tmp_path / "d.usdc").stat().st_size > 1000, lines
+    np.testing.assert_array_equal(CrowdResult.load(tmp_path / "again.npz").bodies.vertices, b.vertices)  # kept
 
     # On a scene's frames: resampled to 24 fps, numbered from 1001 (no result file needed for that).
     code, lines = _worker("--from-result", "r.npz", "--usd", "e.usda", "--fps", 24, "--frame-start", 1001,
@@ -85,6 +91,10 @@ def test_plan_animate_bodies_usd(tmp_path):
     again = CrowdResult.load(tmp_path / "m.npz")
     assert np.allclose(again.plan_positions, result.plan_positions)
     assert np.allclose(again.motion["root_positions"], result.motion["root_positions"], atol=1e-5)
+    # the plans of a result with bodies: those were the earlier motion's, so without --bodies there are none
+    code, lines = _worker("--scene", scene, "--plan-from", "r.npz", "--out", "m2.npz", "--motion", "kinematic",
+                          cwd=tmp_path)
+    assert code == 0 and CrowdResult.load(tmp_path / "m2.npz").bodies is None, lines
     code, lines = _worker("--scene", scene, "--plan-from", "plan.npz", "--out", "p.npz", "--motion", "physics",
                           cwd=tmp_path)
     assert code == 1 and "only kinematic" in lines[-1]["error"] and not (tmp_path / "p.npz").exists()
@@ -158,7 +168,7 @@ def test_physics_motion_with_bodies_and_summary_and_missing_policy(tmp_path):
     assert any(ln.get("message", "").startswith("following plan 1, 0.0 s: physics ") for ln in lines), lines
     result = CrowdResult.load(tmp_path / "p.npz")
     x = result.extras
-    assert x["physics_fell"].shape == (2,) and x["bake_rest_joints"].shape == (2, 24, 3)
+    assert x["physics_fell"].shape == (2,) and result.bodies.rest_joints.shape == (2, 24, 3)
     assert [str(s) for s in x["physics_summary"]] == physics_summary(x, result.agent_ids)
     assert [str(k) for k in x["physics_event_kinds"]] == list(EVENT_KINDS)
 

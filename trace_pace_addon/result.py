@@ -13,10 +13,14 @@ Per agent outcome (optional; None = not recorded, e.g. a version-1 file):
     (NaN = missed) and its closest approach;
   * `events` (`Events`): what followers reported (falls, lost paths, contacts), kinds as int codes into
     `Events.kinds` (saved too; EVENT_KINDS first, in that order).
+For a Blender bake (optional, `Bodies`, the worker's --bodies): every agent's rest skeleton and skinned body
+mesh, what Blender's Python cannot compute without the engine.
 Plan keys are always present; motion keys come with `animate`; `extras` keeps any other arrays a stage
-wants (per-plan losses, `physics_*`, and for now the worker's `bake_*` arrays, checked by BAKE_EXTRAS).
-Every array is checked for shape and finiteness on save and load, so a truncated or hand-edited file is
-rejected with the key that is wrong. Version-1 files load (without the optional parts).
+wants (per-plan losses, `physics_*`).
+Every array is checked for shape and finiteness (and indices for range) on save and load, so a truncated or
+hand-edited file is rejected with the key that is wrong. Version 3 saves the bodies as `bodies_*`; versions
+1 and 2 kept them as extras `bake_*`, which load into `bodies`. Version-1 files load (without the optional
+parts).
 """
 from __future__ import annotations
 
@@ -31,17 +35,16 @@ from typing import Iterator, Optional
 
 import numpy as np
 
-RESULT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+RESULT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 MOTION_KEYS = ("fps", "joint_names", "root_positions", "joint_quaternions", "joint_positions", "body_shapes")
 OPTIONAL_MOTION_KEYS = ("foot_contacts",)  # (N, F, 4) contact flags, when the motion stage gives them
 MOTION_FRAME_KEYS = ("root_positions", "joint_quaternions", "joint_positions", "foot_contacts")  # (N, F, ...)
 # Event kinds a follower reports (pace.follow.EVENT_KINDS): codes 0.. in this order; other kinds get later codes.
 EVENT_KINDS = ("fell", "lost", "hit_obstacle", "hit_agent")
-# What a bake needs that Blender cannot compute (the worker's --bodies), kept in `extras` under these names:
-# V body vertices, F faces, k joint influences per vertex.
-BAKE_EXTRAS = {"bake_rest_joints": ("N", 24, 3), "bake_body_vertices": ("N", "V", 3), "bake_body_faces": ("F", 3),
-               "bake_body_joint_indices": ("V", "k"), "bake_body_joint_weights": ("V", "k")}
+# Versions 1 and 2 kept the bodies as extras under these names (extra name -> Bodies field).
+_V2_BODY_EXTRAS = {"bake_rest_joints": "rest_joints", "bake_body_vertices": "vertices", "bake_body_faces": "faces",
+                   "bake_body_joint_indices": "joint_indices", "bake_body_joint_weights": "joint_weights"}
 
 
 MAX_ID_LENGTH = 128  # = scene.MAX_ID_LENGTH: ids are stored fixed-width, so their length is bounded
@@ -296,7 +299,67 @@ class Plans:
             _check_finite(key, np.moveaxis(arr, 1, 2)[frames])  # the padding after `steps` may be NaN
 
 
-_PARTS = (("waypoints", Waypoints, "waypoint_"), ("events", Events, "event_"), ("plans", Plans, "plans_"))
+@dataclass
+class Bodies:
+    """What a Blender bake needs that Blender's Python cannot compute (the worker's --bodies): every agent's
+    rest skeleton and, optionally, its skinned body mesh. All agents share one mesh topology (V vertices,
+    F triangles, k joint influences per vertex); only the vertex positions differ."""
+    rest_joints: np.ndarray  # (N, 24, 3) world Z-up metres, the rest pose (motion.body.rest_joint_positions)
+    vertices: Optional[np.ndarray] = None  # (N, V, 3) each agent's mesh in that rest pose
+    faces: Optional[np.ndarray] = None  # (F, 3) int vertex indices
+    joint_indices: Optional[np.ndarray] = None  # (V, k) int SMPL joint of each influence
+    joint_weights: Optional[np.ndarray] = None  # (V, k)
+
+    KEYS = ("rest_joints", "vertices", "faces", "joint_indices", "joint_weights")  # saved as bodies_<key>
+    OPTIONAL = KEYS[1:]  # the mesh: all of these or none
+
+    def __post_init__(self):
+        self.rest_joints = _array(self.rest_joints, np.float32)
+        for key in ("vertices", "joint_weights"):
+            if getattr(self, key) is not None:
+                setattr(self, key, _array(getattr(self, key), np.float32))
+        for key in ("faces", "joint_indices"):  # integer dtype checked in validate: no silent rounding
+            if getattr(self, key) is not None:
+                setattr(self, key, np.asarray(getattr(self, key)))
+
+    @property
+    def has_mesh(self) -> bool:
+        return self.vertices is not None
+
+    def validate(self, n: int) -> None:
+        if self.rest_joints.shape != (n, 24, 3):
+            raise ResultError(f"bodies_rest_joints: expected shape ({n}, 24, 3), got {self.rest_joints.shape}")
+        _check_finite("bodies_rest_joints", self.rest_joints)
+        given = [k for k in self.OPTIONAL if getattr(self, k) is not None]
+        if not given:
+            return
+        absent = [k for k in self.OPTIONAL if getattr(self, k) is None]
+        if absent:
+            raise ResultError(f"bodies_{absent[0]}: missing (bodies_{given[0]} is given; a body mesh needs "
+                              f"{', '.join(self.OPTIONAL)})")
+        v = self.vertices
+        if v.ndim != 3 or v.shape[0] != n or v.shape[2] != 3:
+            raise ResultError(f"bodies_vertices: expected shape ({n}, V, 3), got {v.shape}")
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ResultError(f"bodies_faces: expected shape (F, 3), got {self.faces.shape}")
+        ji = self.joint_indices
+        if ji.ndim != 2 or ji.shape[0] != v.shape[1]:
+            raise ResultError(f"bodies_joint_indices: expected shape ({v.shape[1]}, k), got {ji.shape}")
+        if self.joint_weights.shape != ji.shape:
+            raise ResultError(f"bodies_joint_weights: expected shape {ji.shape} (as bodies_joint_indices), "
+                              f"got {self.joint_weights.shape}")
+        _check_finite("bodies_vertices", v)
+        _check_finite("bodies_joint_weights", self.joint_weights)
+        for key, top in (("faces", v.shape[1]), ("joint_indices", 24)):
+            arr = getattr(self, key)
+            if arr.dtype.kind not in "iu":
+                raise ResultError(f"bodies_{key}: expected integer indices, got {arr.dtype}")
+            if arr.size and (arr.min() < 0 or arr.max() >= top):
+                raise ResultError(f"bodies_{key}: indices must be in 0..{top - 1}")
+
+
+_PARTS = (("waypoints", Waypoints, "waypoint_"), ("events", Events, "event_"), ("plans", Plans, "plans_"),
+          ("bodies", Bodies, "bodies_"))
 
 
 @dataclass
@@ -308,12 +371,13 @@ class CrowdResult:
     planner: str = ""
     seed: int = 0
     motion: dict = field(default_factory=dict)  # MOTION_KEYS when animated
-    extras: dict = field(default_factory=dict)  # other arrays a stage wants to keep (losses, physics_*, bake_*)
+    extras: dict = field(default_factory=dict)  # other arrays a stage wants to keep (losses, physics_*)
     planned_positions: Optional[np.ndarray] = None  # (N, T, 2) what the plans asked for; None = as executed
     planned_headings: Optional[np.ndarray] = None  # (N, T)
     waypoints: Optional[Waypoints] = None  # None = not recorded
     events: Optional[Events] = None  # None = not recorded
     plans: Optional[Plans] = None  # None = not recorded
+    bodies: Optional[Bodies] = None  # None = not prepared for a bake (the worker's --bodies adds them)
     version: int = RESULT_VERSION  # the file version it was read from (RESULT_VERSION when made here)
 
     def __post_init__(self):
@@ -341,10 +405,6 @@ class CrowdResult:
     @property
     def executed_headings(self) -> np.ndarray:
         return self.plan_headings
-
-    def bake_data(self) -> dict:
-        """The worker's bake arrays (BAKE_EXTRAS) without their `bake_` prefix, {} when it added none."""
-        return {k[len("bake_"):]: self.extras[k] for k in BAKE_EXTRAS if k in self.extras}
 
     def validate(self) -> None:
         n = len(self.agent_ids)
@@ -382,25 +442,6 @@ class CrowdResult:
                 part.validate(n)
         if self.motion:
             self._validate_motion(n)
-        self._validate_bake(n)
-
-    def _validate_bake(self, n: int) -> None:
-        sizes = {"N": n}
-        for key, expect in BAKE_EXTRAS.items():
-            if key not in self.extras:
-                continue
-            arr = np.asarray(self.extras[key])
-            if arr.ndim != len(expect):
-                raise ResultError(f"{key}: expected {len(expect)} dimensions {expect}, got shape {arr.shape}")
-            for size, want in zip(arr.shape, expect):
-                want = sizes.setdefault(want, size) if isinstance(want, str) else want
-                if size != want:
-                    raise ResultError(f"{key}: expected shape {expect} with N = {n}, got {arr.shape}")
-            if not np.isfinite(arr).all():
-                raise ResultError(f"{key}: contains non-finite values")
-        faces = self.extras.get("bake_body_faces")
-        if faces is not None and "V" in sizes and np.size(faces) and (np.min(faces) < 0 or np.max(faces) >= sizes["V"]):
-            raise ResultError(f"bake_body_faces: vertex indices must be in 0..{sizes['V'] - 1}")
 
     def _validate_motion(self, n: int) -> None:
         m = self.motion
@@ -444,7 +485,7 @@ class CrowdResult:
         for name, kind, prefix in _PARTS:
             part = getattr(self, name)
             if part is not None:
-                arrays.update({prefix + k: getattr(part, k) for k in kind.KEYS})
+                arrays.update({prefix + k: getattr(part, k) for k in kind.KEYS if getattr(part, k) is not None})
         if self.events is not None:
             arrays["event_kind_names"] = np.array(self.events.kinds, dtype=np.str_)
         for k, v in self.motion.items():
@@ -500,23 +541,44 @@ class CrowdResult:
             extras = {k[len("extra_"):]: z[k] for k in z.files if k.startswith("extra_")}
             parts = {}
             for name, kind, prefix in _PARTS:
+                optional = [prefix + k for k in getattr(kind, "OPTIONAL", ())]  # validate checks these
                 keys = [prefix + k for k in kind.KEYS] + (["event_kind_names"] if kind is Events else [])
                 present = [k for k in keys if k in z.files]
                 if not present:
                     continue
-                missing = [k for k in keys if k not in z.files]
+                missing = [k for k in keys if k not in z.files and k not in optional]
                 if missing:
                     raise ResultError(f"{missing[0]}: missing from {path} (it has {present[0]})")
-                values = {k: z[prefix + k] for k in kind.KEYS}
+                values = {k: z[prefix + k] for k in kind.KEYS if prefix + k in z.files}
                 if kind is Events:
                     values["kinds"] = tuple(str(s) for s in z["event_kind_names"])
                 parts[name] = kind(**values)
+            if version < 3:
+                parts.update(_v2_bodies(extras, len(z["agent_ids"]), path))
             planned = {k: z[k] for k in ("planned_positions", "planned_headings") if k in z.files}
             return cls(agent_ids=[str(s) for s in z["agent_ids"]], plan_dt=float(z["plan_dt"]),
                        plan_positions=z["plan_positions"], plan_headings=z["plan_headings"],
                        planner=str(z["planner"]) if "planner" in z.files else "",
                        seed=int(z["seed"]) if "seed" in z.files else 0, motion=motion, extras=extras,
                        version=version, **planned, **parts)
+
+
+def _v2_bodies(extras: dict, n: int, path: Path) -> dict:
+    """{"bodies": Bodies} from a version-1/2 file's `bake_*` extras (taken out of `extras`), {} without.
+    Errors name the key the file has (extra_bake_...), not the version-3 one."""
+    old = {name: extras.pop(key) for key, name in _V2_BODY_EXTRAS.items() if key in extras}
+    if not old:
+        return {}
+    if "rest_joints" not in old:
+        raise ResultError(f"extra_bake_rest_joints: missing from {path} (it has other extra_bake_* arrays)")
+    bodies = Bodies(**old)
+    try:
+        bodies.validate(n)
+    except ResultError as e:
+        key, _, why = str(e).partition(":")
+        legacy = {f"bodies_{name}": f"extra_{k}" for k, name in _V2_BODY_EXTRAS.items()}
+        raise ResultError(f"{legacy.get(key, key)}:{why} (in {path})") from None
+    return {"bodies": bodies}
 
 
 def _check_npz(path: Path, what: str = "CrowdResult") -> None:

@@ -13,9 +13,9 @@ cancel. Every output is written to a temporary file in its folder and renamed in
 whole run has succeeded, so a cancelled, killed or failed run leaves the files that were at --out and
 --usd exactly as they were (`--from-result X --out X` included). Output paths are checked before any work.
 Scene files outside the scene's folder are refused unless --allow-outside-files.
-`--bodies` adds what a bake needs that Blender cannot compute itself (no engine dependencies there):
-extras `bake_rest_joints` (N, 24, 3) and a skinned body per agent, `bake_body_vertices` (N, V, 3) with
-shared `bake_body_faces`, `bake_body_joint_indices` and `bake_body_joint_weights`. A physics result also
+`--bodies` adds what a bake needs that Blender cannot compute itself (no engine dependencies there): the
+result's `bodies` (result.Bodies), every agent's rest joints (N, 24, 3) and skinned body mesh (N, V, 3) with
+shared faces, joint indices and joint weights. A physics result also
 gets extras `physics_summary` (the engine's summary lines) and `physics_event_kinds` (the names that
 `physics_event_kind` indexes), so the add-on shows the outcome without importing the engine.
 `--plan-from` gives motion to the plans of an earlier result of the same scene instead of planning again
@@ -102,8 +102,9 @@ def progress_lines(clock: Optional[Clock] = None):
 
 
 def add_bodies(result) -> None:
-    """Rest joints and skinned meshes of every agent's body shape, as result extras."""
+    """Rest joints and skinned meshes of every agent's body shape, as the result's `bodies`."""
     from .motion.body import BodyShape, body_mesh, rest_joint_positions
+    from .result import Bodies
 
     rest, verts = [], []
     faces = indices = weights = None
@@ -116,11 +117,8 @@ def add_bodies(result) -> None:
         elif f.shape != faces.shape or not np.array_equal(f, faces):
             raise RuntimeError("body meshes of different shapes do not share one topology")
         verts.append(v)
-    result.extras.update(bake_rest_joints=np.asarray(rest, dtype=np.float32),
-                         bake_body_vertices=np.asarray(verts, dtype=np.float32),
-                         bake_body_faces=np.asarray(faces, dtype=np.int32),
-                         bake_body_joint_indices=np.asarray(indices, dtype=np.int32),
-                         bake_body_joint_weights=np.asarray(weights, dtype=np.float32))
+    result.bodies = Bodies(rest_joints=rest, vertices=verts, faces=np.asarray(faces, dtype=np.int32),
+                           joint_indices=np.asarray(indices, dtype=np.int32), joint_weights=weights)
 
 
 def add_physics_summary(result) -> None:
@@ -169,7 +167,8 @@ def run(args, progress: Progress) -> Path:
             plan = CrowdResult.load(args.plan_from)
             if plan.agent_ids != [a.id for a in scene.agents]:
                 raise ValueError("--plan-from: the plan's agents are not the scene's")
-            plan.motion, plan.extras = {}, {k: v for k, v in plan.extras.items() if not k.startswith(("bake_", "physics_"))}
+            plan.motion, plan.bodies = {}, None  # the earlier motion's, not the one made here
+            plan.extras = {k: v for k, v in plan.extras.items() if not k.startswith("physics_")}
             progress.report(0.0, "animating the current plan")
             result = animate(scene, plan, args.motion, progress.sub(0.0, share, f"{args.motion} motion: "),
                              policy=args.policy)
