@@ -13,14 +13,17 @@ Per agent outcome (optional; None = not recorded, e.g. a version-1 file):
     (NaN = missed) and its closest approach;
   * `events` (`Events`): what followers reported (falls, lost paths, contacts), kinds as int codes into
     `Events.kinds` (saved too; EVENT_KINDS first, in that order).
-For a Blender bake (optional, `Bodies`, the worker's --bodies): every agent's rest skeleton and skinned body
-mesh, what Blender's Python cannot compute without the engine.
+For a Blender bake (optional, None = not prepared):
+  * `bodies` (`Bodies`, the worker's --bodies): every agent's rest skeleton `bodies_rest_joints` (N, 24, 3)
+    and, with it or not at all, its skinned body mesh: `bodies_vertices` (N, V, 3) and the shared topology
+    `bodies_faces` (F, 3), `bodies_joint_indices` (V, k), `bodies_joint_weights` (V, k); what Blender's
+    Python cannot compute without the engine.
 Plan keys are always present; motion keys come with `animate`; `extras` keeps any other arrays a stage
 wants (per-plan losses, `physics_*`).
 Every array is checked for shape and finiteness (and indices for range) on save and load, so a truncated or
-hand-edited file is rejected with the key that is wrong. Version 3 saves the bodies as `bodies_*`; versions
-1 and 2 kept them as extras `bake_*`, which load into `bodies`. Version-1 files load (without the optional
-parts).
+hand-edited file is rejected with the key that is wrong. Version 3 added `bodies`: versions 1 and 2 kept
+them as extras (`extra_bake_rest_joints`, `extra_bake_body_vertices`, ...), which load into `bodies`.
+Version-1 files load (without the other optional parts).
 """
 from __future__ import annotations
 
