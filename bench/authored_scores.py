@@ -10,7 +10,8 @@ and the scene, so ORCA and TRACE are scored the same way:
 - agent collision: a pair of agents whose centres come closer than COLLISION_DISTANCE at some frame;
 - obstacle clearance: the smallest gap between an agent's disc and an obstacle polygon (negative = inside);
 - group spread: per group the largest pairwise distance at each frame, its SPREAD_PERCENTILE over frames;
-- time to arrive: the first frame within the final waypoint's radius.
+- time to arrive: the first frame within the final waypoint's radius;
+- top speed: the fastest step of any agent (a check that no planner edit makes agents jump).
 numpy only (`result_summary.polygon_distance` for obstacles).
 """
 from __future__ import annotations
@@ -45,6 +46,7 @@ class SceneScores:
     group_spread: float  # metres, the worst group (nan without groups)
     arrive_mean: float  # seconds, over the agents that arrived
     arrive_max: float
+    top_speed: float  # m/s
     wall: float = float("nan")  # seconds to plan
 
     @property
@@ -134,4 +136,5 @@ def score(scene: CrowdScene, positions: np.ndarray, dt: float, wall: Optional[fl
                        group_spread=group_spread(scene, positions),
                        arrive_mean=float(arrivals.mean()) if len(arrivals) else float("nan"),
                        arrive_max=float(arrivals.max()) if len(arrivals) else float("nan"),
+                       top_speed=float(np.linalg.norm(np.diff(positions, axis=1), axis=-1).max(initial=0.0) / dt),
                        wall=float("nan") if wall is None else wall)

@@ -25,7 +25,7 @@ from trace_pace_addon.scene import CrowdScene  # noqa: E402
 
 SCENES = REPO / "bench" / "scenes"
 HEADER = ("| scene | planner | waypoints | finals | intermediate | timed | collisions | clearance (m) | "
-          "group spread (m) | arrive mean / max (s) | wall (s) |\n|---|---|---|---|---|---|---|---|---|---|---|")
+          "group spread (m) | arrive mean / max (s) | top speed (m/s) | wall (s) |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def scene_names() -> list[str]:
@@ -64,7 +64,7 @@ def row(name: str, planner: str, s: SceneScores) -> str:
     arrive = "-" if s.arrive_mean != s.arrive_mean else f"{s.arrive_mean:.1f} / {s.arrive_max:.1f}"
     return (f"| {name} | {planner} | {frac(s.waypoints, s.waypoints_total)} | {frac(s.finals, s.finals_total)} | "
             f"{frac(s.intermediate, s.intermediate_total)} | {frac(s.timed, s.timed_total)} | {s.collisions} | "
-            f"{clearance} | {spread} | {arrive} | {s.wall:.1f} |")
+            f"{clearance} | {spread} | {arrive} | {s.top_speed:.1f} | {s.wall:.1f} |")
 
 
 def write_section(path: Path, label: str, text: str) -> None:

@@ -107,37 +107,47 @@ def test_histories_synthesised_or_taken_from_past():
     assert ctx.neigh_past.shape[1] == MODEL_NEIGHBOURS and ctx.neigh_past[0, :2, -1, 7].tolist() == [1, 1]
 
 
+def aims(s, time, reached, start=None):
+    """The planner's Targets for scene `s` at `time` with `reached` waypoints per agent."""
+    raster = maps.WorldRaster.from_scene(s)
+    spots = P.stand_spots(s, P.G.WalkableMap(raster))[0]
+    start = s.positions() if start is None else start
+    return P.targets(s, P.Routes(s), spots, start, time, reached, 52, 0.1)
+
+
+def objectives(s, time, reached):
+    gen = torch.Generator().manual_seed(0)
+    return P.scene_objectives(s, maps.WorldRaster.from_scene(s), aims(s, time, reached), gen)
+
+
 def test_objectives_follow_the_scene_guidance():
     s = scene()
-    raster = maps.WorldRaster.from_scene(s)
-    gen = torch.Generator().manual_seed(0)
     names = lambda objs: {o.name for o in objs}
-    objs = P.scene_objectives(s, raster, s.positions(), 0.0, [0, 0, 0], 52, 0.1, gen)
-    assert names(objs) == {"waypoint", "agent_avoidance", "obstacle_avoidance", "social_groups"}
+    objs = objectives(s, 0.0, [0, 0, 0])
+    # a's route: the untimed waypoint, then on toward the timed one (its points at the speed that is on time)
+    assert names(objs) == {"waypoint", "timed_route", "agent_avoidance", "obstacle_avoidance", "social_groups"}
     wp = next(o for o in objs if o.name == "waypoint")
     assert wp.agents.tolist() == [True, False, False]  # 6.1 m < 5.2 s x 1.2 m/s: the any-time loss
     # the second waypoint is timed at 7.5 s: from t = 4 s it is 35 steps ahead, the at-time loss
-    objs = P.scene_objectives(s, raster, s.positions(), 4.0, [1, 0, 0], 52, 0.1, gen)
+    objs = objectives(s, 4.0, [1, 0, 0])
     assert "waypoint_at_time" in names(objs) and "waypoint" not in names(objs)
     s2 = scene(agent_avoidance=False, social_groups=False, obstacle_avoidance=False, waypoints=False,
                target_speed=1.0, speed_limit=1.5, weights={"min_speed": 10.0, "target_speed": 5.0})
-    objs = P.scene_objectives(s2, raster, s2.positions(), 0.0, [0, 0, 0], 52, 0.1, gen)
+    objs = objectives(s2, 0.0, [0, 0, 0])
     assert names(objs) == {"target_speed", "speed_limit", "min_speed"}
     assert next(o for o in objs if o.name == "target_speed").weight == 5.0
 
 
 def test_final_waypoint_gets_low_speed_after_arrival_then_the_stay_loss():
     s = scene()
-    raster = maps.WorldRaster.from_scene(s)
-    gen = torch.Generator().manual_seed(0)
     names = lambda objs: {o.name for o in objs}
     # the final waypoint (timed 7.5 s) from t = 4 s: at-time at step 34 and low speed after arrival
-    objs = P.scene_objectives(s, raster, s.positions(), 4.0, [1, 0, 0], 52, 0.1, gen)
+    objs = objectives(s, 4.0, [1, 0, 0])
     assert next(o for o in objs if o.name == "arrival_speed").agents.tolist() == [True, False, False]
     assert "waypoint_stay" not in names(objs)
-    objs = P.scene_objectives(s, raster, s.positions(), 0.0, [0, 0, 0], 52, 0.1, gen)
+    objs = objectives(s, 0.0, [0, 0, 0])
     assert not {"waypoint_stay", "arrival_speed"} & names(objs)  # the first waypoint is not the last one
-    objs = P.scene_objectives(s, raster, s.positions(), 8.0, [2, 0, 0], 52, 0.1, gen)  # both reached
+    objs = objectives(s, 8.0, [2, 0, 0])  # both reached
     assert next(o for o in objs if o.name == "waypoint_stay").agents.tolist() == [True, False, False]
     # the low-speed objective counts only from the first step within the radius on
     from trace_pace_addon.trace import guidance as G
@@ -179,30 +189,37 @@ def _stops_at_last_waypoint():
         assert pos[0, :, 0].max() < 3.5
 
 
+def edit(s, reached, start, pos):
+    """The planner's edit of agent 0's path (T, 2) (in place) from `start`, heading +x, standing."""
+    head = np.zeros(len(pos))
+    return P.edit_path(aims(s, 0.0, reached, start), 0, start[0], 0.0, 0.0, pos, head, 0.1,
+                       lambda p: np.ones(len(p), bool))
+
+
 def test_settling_onto_the_final_waypoint_decelerates_without_overshoot():
     s = CrowdScene.from_dict({"version": 1, "duration": 5.0, "agents": [
         {"id": "a", "position": [0, 0], "heading": 0.0, "waypoints": [{"position": [3, 0]}]}]})
     x = 0.12 * np.arange(1, 53)  # walking through the waypoint at 1.2 m/s
-    pos = np.stack([x, np.zeros(52)], -1)[None].copy()
-    head = np.zeros((1, 52))
-    held = P.hold_at_final_waypoint(s, [0], np.zeros((1, 2)), np.zeros(1), pos, head, 0.1)
-    assert held[0] < 52
-    np.testing.assert_allclose(pos[0, held[0]:], [[3, 0]] * (52 - held[0]), atol=1e-9)
-    assert (np.diff(pos[0, :, 0]) >= -1e-9).all() and pos[0, :, 0].max() <= 3 + 1e-9  # monotone, stops on it
-    v = np.diff(pos[0, :, 0]) / 0.1
+    pos = np.stack([x, np.zeros(52)], -1)
+    held = edit(s, [0], np.zeros((1, 2)), pos)
+    assert held < 52
+    np.testing.assert_allclose(pos[held:], [[3, 0]] * (52 - held), atol=1e-9)
+    assert (np.diff(pos[:, 0]) >= -1e-9).all() and pos[:, 0].max() <= 3 + 1e-9  # monotone, stops on it
+    v = np.diff(pos[:, 0]) / 0.1
     assert np.abs(np.diff(v)).max() / 0.1 < 3.0  # no jump from walking speed to rest
-    # a plan passing 2 m beside the waypoint and walking on stops at its closest approach instead
-    side = np.stack([x, np.full(52, 2.0)], -1)[None].copy()
-    held = P.hold_at_final_waypoint(s, [0], np.zeros((1, 2)), np.zeros(1), side, np.zeros((1, 52)), 0.1)
-    assert held[0] < 52
-    np.testing.assert_allclose(side[0, -1], [3.0, 2.0], atol=0.07)  # the closest point of the path (x = 3.0 +- 0.06)
+    # a plan passing 1.5 m beside the waypoint and walking on turns in to it from its closest approach
+    side = np.stack([x, np.full(52, 1.5)], -1)
+    held = edit(s, [0], np.zeros((1, 2)), side)
+    assert held < 52
+    np.testing.assert_allclose(side[-1], [3.0, 0.0], atol=1e-9)
+    assert np.linalg.norm(np.diff(side, axis=0), axis=-1).max() / 0.1 < 2.0  # walking, no jump
     # a plan still approaching (its closest point is its end) is left alone
-    short = np.stack([x * 0.3, np.full(52, 2.0)], -1)[None].copy()
+    short = np.stack([x * 0.3, np.full(52, 2.0)], -1)
     before = short.copy()
-    assert P.hold_at_final_waypoint(s, [0], np.zeros((1, 2)), np.zeros(1), short, np.zeros((1, 52)), 0.1)[0] == 52
+    assert edit(s, [0], np.zeros((1, 2)), short) == 52
     np.testing.assert_array_equal(short, before)
     # an agent already within the radius stays (and settles onto the waypoint)
-    pos2 = np.full((1, 52, 2), 5.0)
-    P.hold_at_final_waypoint(s, [1], np.array([[2.8, 0.0]]), np.zeros(1), pos2, np.zeros((1, 52)), 0.1)
-    np.testing.assert_allclose(pos2[0, -1], [3, 0])
-    assert np.linalg.norm(pos2[0] - [3, 0], axis=-1).max() <= 0.2 + 1e-9
+    pos2 = np.full((52, 2), 5.0)
+    edit(s, [1], np.array([[2.8, 0.0]]), pos2)
+    np.testing.assert_allclose(pos2[-1], [3, 0])
+    assert np.linalg.norm(pos2 - [3, 0], axis=-1).max() <= 0.2 + 1e-9

@@ -16,6 +16,7 @@ from .scene import CrowdScene
 
 PLAN_DT = 0.1  # the planning rate (10 Hz) of every executed history
 REACHED = 0.5  # metres: a waypoint counts as reached once the executed path came this close
+EARLY = 0.5  # seconds: a timed waypoint counts as reached no earlier than this before its time
 
 
 @dataclass
@@ -110,12 +111,16 @@ class CrowdState:
     def _mark_reached(self, positions: np.ndarray, times: np.ndarray) -> None:
         # Waypoints are taken in order; each one counts if a frame of the segment came within REACHED (the
         # rule the TRACE planner always used), reached at the first such frame; the next one can be reached
-        # from that frame on (not before it), so reached times never go back.
+        # from that frame on (not before it), so reached times never go back. A timed waypoint counts only
+        # from EARLY before its time: an agent there early waits for it (a stand-and-wait waypoint).
         for i, agent in enumerate(self.scene.agents):
             first = 0
             while len(self.reached[i]) < len(agent.waypoints):
-                target = np.asarray(agent.waypoints[len(self.reached[i])].position)
-                within = np.flatnonzero(np.linalg.norm(positions[i, first:] - target, axis=-1) <= REACHED)
+                w = agent.waypoints[len(self.reached[i])]
+                close = np.linalg.norm(positions[i] - np.asarray(w.position), axis=-1) <= REACHED
+                if w.time is not None:
+                    close &= times >= w.time - EARLY - 1e-9
+                within = np.flatnonzero(close[first:])
                 if not len(within):
                     break
                 first += int(within[0])

@@ -207,6 +207,25 @@ class _Roadmap:
                 break
         return self.nodes[best] if best is not None and np.isfinite(best_cost) else np.asarray(goal)
 
+    def path(self, pos: np.ndarray, goal, legs: int = 32) -> np.ndarray:
+        """(K, 2) the corners of the route from `pos` to `goal`, the goal last: the roadmap nodes it passes
+        while the goal is hidden (the learned planner's subgoals around obstacles)."""
+        goal = (float(goal[0]), float(goal[1]))
+        here, corners = np.asarray(pos, dtype=np.float64), []
+        for _ in range(legs):
+            if not len(self.nodes) or self._visible(here, goal):
+                break
+            costs = self._node_costs(goal)
+            away = np.hypot(*(self.nodes - here).T)
+            order = np.argsort(np.where(away > 1e-6, costs + away, np.inf))[:ROADMAP_TRIES]
+            step = next((k for k in order if np.isfinite(costs[k]) and away[k] > 1e-6
+                         and self._visible(here, self.nodes[k])), None)
+            if step is None:
+                break
+            here = self.nodes[step]
+            corners.append(here)
+        return np.array(corners + [np.asarray(goal)])
+
 
 class _Steering:
     """Per-agent waypoint following: which waypoint is active and the preferred velocity toward it."""

@@ -79,6 +79,15 @@ def waypoint_at_time(positions: torch.Tensor, goal: torch.Tensor, step: torch.Te
     return _dist(positions.gather(2, idx)[:, :, 0], goal[:, None])
 
 
+def waypoint_path(positions: torch.Tensor, points: torch.Tensor, steps: torch.Tensor, slack: float = 0.0) -> torch.Tensor:
+    """Mean distance beyond `slack` metres at the future step indices `steps` (K,) to `points` (N, K, 2):
+    where a route puts the agent at several times of the horizon (ours: a timed path, so the part of a
+    plan that is executed follows the route and its speed, not only the plan's end; the slack leaves room
+    to step aside for others)."""
+    at = positions[:, :, steps.long().clamp(0, positions.shape[2] - 1)]  # (N, S, K, 2)
+    return F.relu(_dist(at, points[:, None]) - slack).mean(-1)
+
+
 STAY_SPEED = 0.5  # seconds: in the stay loss, 1 m/s after arrival costs as much as standing 0.5 m off
 
 
@@ -114,8 +123,9 @@ def global_waypoint(positions: torch.Tensor, start: torch.Tensor, goal: torch.Te
 # ---------------------------------------------------------------- avoidance
 
 
-def agent_collision(positions: torch.Tensor, radii: torch.Tensor, buffer: float) -> torch.Tensor:
-    """Sum over t and other agents j of [d <= thr] (1 - d / thr), thr = r_i + r_j + buffer; sample n vs n."""
+def agent_collision(positions: torch.Tensor, radii: torch.Tensor, buffer) -> torch.Tensor:
+    """Sum over t and other agents j of [d <= thr] (1 - d / thr), thr = r_i + r_j + buffer; sample n vs n.
+    `buffer`: metres, or (N, N) per pair (ours: agents sharing a final spot stand closer)."""
     n = positions.shape[0]
     d = _dist(positions[:, None], positions[None])  # (N, N, S, T)
     thr = (radii[:, None] + radii[None] + buffer)[:, :, None, None]
@@ -128,7 +138,7 @@ PAIR_BLOCK = 32  # agents per block in agent_collision_pairs (bounds its (block,
 
 
 def agent_collision_pairs(positions: torch.Tensor, fixed: torch.Tensor, cols: torch.Tensor, radii: torch.Tensor,
-                          buffer: float) -> torch.Tensor:
+                          buffer) -> torch.Tensor:
     """agent_collision's terms of agent i's samples (N, S, T, 2) against the fixed plans (K, T, 2) of agents
     `cols`: (N, S, K), summed over t; zero where i is the agent of that column."""
     n, s = positions.shape[:2]
@@ -136,13 +146,14 @@ def agent_collision_pairs(positions: torch.Tensor, fixed: torch.Tensor, cols: to
     for a in range(0, n, PAIR_BLOCK):
         b = slice(a, a + PAIR_BLOCK)
         d = _dist(positions[b, :, None], fixed[None, None])  # (block, S, K, T)
-        thr = (radii[b, None] + radii[cols][None] + buffer)[:, None, :, None]
+        gap = buffer[b][:, cols] if isinstance(buffer, torch.Tensor) else buffer
+        thr = (radii[b, None] + radii[cols][None] + gap)[:, None, :, None]
         out[b] = torch.where(d <= thr, 1 - d / thr, torch.zeros_like(d)).sum(-1)
     same = torch.arange(n)[:, None] == cols[None]  # (N, K)
     return out.masked_fill(same[:, None, :], 0.0)
 
 
-def agent_avoidance(weight: float, radii: torch.Tensor, buffer: float) -> Objective:
+def agent_avoidance(weight: float, radii: torch.Tensor, buffer) -> Objective:
     """The agent-avoidance objective, with its pair terms for the joint sample choice."""
     return Objective("agent_avoidance", weight, lambda p: agent_collision(p.positions, radii, buffer),
                      pairs=lambda pos, fixed, cols: agent_collision_pairs(pos, fixed, cols, radii, buffer))

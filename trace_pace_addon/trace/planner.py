@@ -34,6 +34,7 @@ and agent collisions from 0.4-0.6 to 0.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -44,7 +45,7 @@ import numpy as np
 import torch
 
 from .. import maps
-from ..crowd_state import REACHED, CrowdState, Plan
+from ..crowd_state import EARLY, REACHED, CrowdState, Plan
 from ..data.features import MODEL_NEIGHBOURS, history_features, neighbour_features
 from ..progress import Progress
 from ..scene import CrowdScene
@@ -57,11 +58,23 @@ from .weights import weights_for
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "trace"
 DEFAULT_WEIGHTS_FILE = ASSETS / "trace.pt"
-HOLD_RADIUS = 1.0  # metres: within this of its final waypoint a plan settles onto it and stops
-PASS_RADIUS = 3.0  # metres: a plan passing its final waypoint this close and walking away stops at its closest approach
+HOLD_RADIUS = 1.0  # metres: within this of its stand spot a plan settles onto it and stops
+PASS_RADIUS = 3.0  # metres: a plan passing its stand spot this close and walking away turns in to it
 PASS_AWAY = 0.5  # metres it must draw away after the closest approach to count as passing
 SETTLE_SPEED = 0.4  # m/s: a slower (or standing) agent settles onto its final waypoint as if at this speed
 MOVING = 0.02  # metres per frame: slower frames keep the previous heading
+SNAP_RADIUS = 1.5  # metres: a plan passing an intermediate or timed waypoint this close is bent through it
+MAX_BEND = 1.0  # m/s: the most sideways speed a bend may add (a larger miss is left to the next plans)
+BEND_FADE = 15  # steps over which a bend fades back into the sampled path after the waypoint
+SPOT_MARGIN = 0.05  # metres between the discs of agents standing around one shared final waypoint
+MAX_SPEED = 2.0  # m/s: the fastest a timed waypoint may ask an agent to walk
+ROUTE_STEPS = (9, 19, 29, 39, 51)  # horizon steps at which plans are held to their route's points
+ROUTE_SLACK = 0.6  # metres off a route's point that cost nothing (room to step aside)
+FORMATION = 2.0  # metres: group members whose goals lie this close to theirs' mean walk in formation
+TURN_AROUND = math.radians(100)  # an agent whose route starts further round than this from its heading turns first
+TURN_RATE = 3.0  # rad/s it turns at, standing
+STOP_DECELERATION = 2.0  # m/s^2 it stops at before turning
+CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
             "selection": "joint"}
 OPTION_KEYS = set(DEFAULTS) | {"weights", "value_fn"}
@@ -169,76 +182,271 @@ def build_context(tracks: Tracks, extent: np.ndarray, raster: maps.WorldRaster, 
                    world_from_agent=torch.tensor(np.concatenate([pos, heading[:, None]], 1), dtype=torch.float32))
 
 
+# ---------------------------------------------------------------- where each agent heads
+
+
+class Routes:
+    """Routes between points around the scene's obstacles: the ORCA baseline's roadmap (`orca._Roadmap`,
+    nodes at the grown obstacles' corners), so a goal behind an obstacle gets subgoals that lead round it.
+    Legs between two waypoints are cached (they do not change over a run)."""
+
+    def __init__(self, scene: CrowdScene):
+        self.roadmap, self._legs = None, {}
+        if scene.obstacles or scene.walkable:
+            import rvo2
+
+            from ..orca import _Roadmap, add_obstacles
+            sim = rvo2.PyRVOSimulator(0.1, 1.0, 1, 1.0, 1.0, 0.3, 1.0)
+            polygons = [o.polygon for o in scene.obstacles]
+            add_obstacles(sim, polygons, scene.walkable)
+            self.roadmap = _Roadmap(sim, polygons, scene.walkable, float(scene.radii().max()))
+
+    def leg(self, a, b, cache: bool = False) -> np.ndarray:
+        """(K, 2) the corners from `a` to `b`, `b` last (just `b` where it is in sight)."""
+        key = (tuple(a), tuple(b))
+        if key in self._legs:
+            return self._legs[key]
+        out = self.roadmap.path(np.asarray(a, float), b) if self.roadmap is not None else np.asarray([b], float)
+        if cache:
+            self._legs[key] = out
+        return out
+
+    def route(self, start: np.ndarray, waypoints: list) -> tuple[np.ndarray, list[float]]:
+        """The polyline from `start` through `waypoints` (positions) and the arc length at each waypoint."""
+        points, arcs, length = [np.asarray(start, float)], [], 0.0
+        for k, w in enumerate(waypoints):
+            leg = self.leg(points[-1] if k == 0 else waypoints[k - 1], w, cache=k > 0)
+            for q in leg:
+                length += float(np.linalg.norm(q - points[-1]))
+                points.append(np.asarray(q, float))
+            arcs.append(length)
+        return np.array(points), arcs
+
+
+def along(points: np.ndarray, distance: float) -> np.ndarray:
+    """The point `distance` metres along a polyline (K, 2) (its end beyond its length)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    for k, length in enumerate(seg):
+        if distance <= length and length > 0:
+            return points[k] + (points[k + 1] - points[k]) * (distance / length)
+        distance -= length
+    return points[-1].copy()
+
+
+def stand_spots(scene: CrowdScene, walkable: "G.WalkableMap") -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) where each agent stands at the end of its route, and (N,) which shared spot it is at (-1: its
+    own). Its final waypoint, or, where agents' final waypoints are too close for all to stand on (closer
+    than two radii plus the social distance), a spot of a hexagonal packing around their mean, two radii
+    and SPOT_MARGIN apart (within 1 m of it for up to seven agents) and clear of obstacles. Agents take spots
+    in the order they should arrive (straight-line time), each the free spot nearest the centre, ties to
+    the side it comes from, so early arrivals do not stand in the way of later ones."""
+    n = len(scene.agents)
+    spots = np.array([a.waypoints[-1].position if a.waypoints else a.position for a in scene.agents], float)
+    radii = scene.radii()
+    has = np.array([bool(a.waypoints) for a in scene.agents])
+    clash = np.linalg.norm(spots[:, None] - spots[None], axis=-1) < radii[:, None] + radii[None] + scene.guidance.social_distance
+    label, cluster = np.arange(n), np.full(n, -1)
+    for i in range(n):  # connected components of clashing final waypoints
+        for j in np.flatnonzero(clash[i] & has & has[i]):
+            label[label == label[j]] = label[i]
+    for group in np.unique(label):
+        members = np.flatnonzero((label == group) & has)
+        if len(members) < 2:
+            continue
+        centre, cluster[members] = spots[members].mean(0), group
+        spacing = 2 * radii[members].max() + SPOT_MARGIN
+        slots = _packing(centre, len(members), spacing, radii[members].max(), walkable)
+        came = np.array([scene.agents[i].waypoints[-2].position if len(scene.agents[i].waypoints) > 1
+                         else scene.agents[i].position for i in members], float)
+        eta = np.linalg.norm(came - centre, axis=1) / np.maximum([scene.agents[i].speed for i in members], 0.1)
+        free = np.ones(len(slots), bool)
+        for m in np.argsort(eta, kind="stable"):
+            side = came[m] - centre
+            side = side / max(float(np.linalg.norm(side)), 1e-9)
+            cost = np.linalg.norm(slots - centre, axis=1) + 0.1 * np.linalg.norm(slots - (centre + side * spacing), axis=1)
+            k = int(np.argmin(np.where(free, cost, np.inf)))
+            free[k] = False
+            spots[members[m]] = slots[k]
+    return spots, cluster
+
+
+def _packing(centre: np.ndarray, count: int, spacing: float, radius: float, walkable: "G.WalkableMap") -> np.ndarray:
+    """`count` points of a hexagonal lattice `spacing` apart around `centre`, nearest first, with a body's clearance
+    from obstacles (the centre itself kept whatever its clearance: it is the artist's waypoint)."""
+    rings = 1
+    while True:
+        r = np.arange(-2 * rings, 2 * rings + 1)
+        i, j = np.meshgrid(r, r, indexing="ij")
+        pts = centre + spacing * np.stack([i + 0.5 * j, j * math.sqrt(3) / 2], -1).reshape(-1, 2)
+        d = np.linalg.norm(pts - centre, axis=1)
+        clear = (walkable.clearance(pts) >= radius) | (d < 1e-9)
+        pts = pts[clear][np.argsort(d[clear], kind="stable")]
+        if len(pts) >= count or rings > 8:
+            return pts[:max(count, 1)]
+        rings += 1
+
+
+@dataclass
+class Targets:
+    """What one plan aims each agent at (built by `targets`). Waypoint indices are into agent.waypoints."""
+    target: np.ndarray  # (N,) index of the waypoint aimed for (len(waypoints) when done; -1 no waypoints)
+    goal: np.ndarray  # (N, 2) that waypoint's position (the stand spot for a final one)
+    reach: np.ndarray  # (N,) bool: the goal is within one horizon's walk (any-time / at-time loss on it)
+    step: np.ndarray  # (N,) its step index in the horizon where it is timed and within it, else -1
+    final: np.ndarray  # (N,) bool: the goal is the end of the route
+    done: np.ndarray  # (N,) bool: standing at the end of the route
+    route: np.ndarray  # (N, K, 2) where the route has them at the ROUTE_STEPS of the horizon
+    walking: np.ndarray  # (N,) bool: the route applies
+    wait: np.ndarray  # (N,) step until which the agent stands at its (timed) goal before walking on, -1 none
+    wait_at: np.ndarray  # (N, 2) where it waits
+    speed: np.ndarray  # (N,) the speed the route is walked at (preferred, or what arrives on time)
+    timed: np.ndarray  # (N,) bool: the route's speed is set by a timed waypoint ahead
+    line: list  # per agent its route's polyline (K, 2) from its position (None without one)
+    turn: np.ndarray  # (N,) radians from its heading to its route where it must turn round first, else 0
+
+
+def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndarray, time_now: float,
+            reached: list[int], horizon: int, dt: float, headings: Optional[np.ndarray] = None) -> Targets:
+    """Per agent: its first unreached waypoint (a final one is its stand spot), whether it is within the
+    horizon, and a subgoal on the route (roadmap corners round obstacles, then the waypoints after it) at
+    the distance the horizon walks: at the preferred speed, or, with a timed waypoint ahead, at the speed
+    that arrives on time over the route's length (a timed subgoal). An agent standing within HOLD_RADIUS of
+    a timed waypoint before its time waits there (`wait`), aiming meanwhile at the waypoint after it."""
+    n, span = len(scene.agents), horizon * dt
+    t = Targets(target=np.full(n, -1), goal=start.copy(), reach=np.zeros(n, bool), step=np.full(n, -1),
+                final=np.zeros(n, bool), done=np.zeros(n, bool), walking=np.zeros(n, bool),
+                route=np.repeat(start[:, None], len(ROUTE_STEPS), 1),
+                wait=np.full(n, -1), wait_at=start.copy(), speed=np.array([max(a.speed, 0.1) for a in scene.agents]),
+                timed=np.zeros(n, bool), line=[None] * n, turn=np.zeros(n))
+    for i, a in enumerate(scene.agents):
+        if not a.waypoints:
+            continue
+        k = reached[i]
+        positions = [w.position for w in a.waypoints[:-1]] + [tuple(spots[i])]
+        gap = np.linalg.norm(start[i] - positions[min(k, len(positions) - 1)])
+        if k < len(a.waypoints) - 1 and a.waypoints[k].time is not None and gap < HOLD_RADIUS \
+                and a.waypoints[k].time - time_now > gap / max(a.speed, 0.1) + EARLY:  # there early: wait
+            t.wait[i] = int(round((a.waypoints[k].time - time_now) / dt)) - 1
+            t.wait_at[i] = positions[k]
+            k += 1
+        t.target[i] = k
+        if k >= len(a.waypoints) or (k == len(a.waypoints) - 1 and np.linalg.norm(start[i] - spots[i]) < HOLD_RADIUS):
+            t.goal[i], t.done[i], t.final[i] = spots[i], True, True
+            continue
+        line, arcs = routes.route(start[i], positions[k:])
+        t.goal[i], t.final[i] = positions[k], k == len(a.waypoints) - 1
+        timed = next((j for j in range(k, len(a.waypoints)) if a.waypoints[j].time is not None), None)
+        if timed is not None and t.wait[i] < 0:  # on time: slower toward it, hurrying (only) before it
+            left = a.waypoints[timed].time - time_now
+            on_time = arcs[timed - k] / left if left > dt else t.speed[i]
+            t.speed[i] = min(on_time if timed == k else max(on_time, t.speed[i]), MAX_SPEED)
+            t.timed[i] = True
+        if a.waypoints[k].time is not None and t.wait[i] < 0:
+            step = int(round((a.waypoints[k].time - time_now) / dt)) - 1
+            t.step[i] = step if 0 <= step < horizon else -1
+        t.reach[i] = arcs[0] <= span * t.speed[i] or t.step[i] >= 0
+        # the route's points at ROUTE_STEPS: walked at the route's speed from now (a waiting agent's samples
+        # are walked after its wait, so from now as well), up to a timed waypoint in the horizon at its step
+        # and on from there at the preferred speed, never past a later timed waypoint before its time, and
+        # standing at the end of the route; none where a timed final waypoint lies in the horizon (the
+        # at-time loss takes it there on time)
+        t.walking[i] = not (t.final[i] and t.step[i] >= 0)
+        steps = np.asarray(ROUTE_STEPS) + 1
+        ahead = steps * dt * t.speed[i]
+        if headings is not None and len(line) > 1 and t.wait[i] < 0:
+            way = math.atan2(*(line[1] - line[0])[::-1])
+            t.turn[i] = math.remainder(way - headings[i], 2 * math.pi)
+            t.turn[i] *= abs(t.turn[i]) > TURN_AROUND
+        if t.step[i] >= 0:
+            ahead = np.where(steps <= t.step[i] + 1, arcs[0] * steps / (t.step[i] + 1),
+                             arcs[0] + (steps - t.step[i] - 1) * dt * a.speed)
+        elif timed is not None and a.waypoints[timed].time > time_now + span:
+            ahead = np.minimum(ahead, arcs[timed - k])
+        t.route[i] = [along(line, d) for d in ahead]
+        t.line[i] = line
+    for m in _pace_groups(scene, t, start, span):
+        for i in m:
+            t.route[i] = [along(t.line[i], d) for d in (np.asarray(ROUTE_STEPS) + 1) * dt * t.speed[i]]
+        offset = t.goal[m] - t.goal[m].mean(0)
+        if np.linalg.norm(offset, axis=1).max() <= FORMATION:  # one destination: walk it in formation
+            t.route[m] = t.route[m].mean(0) + offset[:, None]
+    return t
+
+
+def _pace_groups(scene: CrowdScene, t: Targets, start: np.ndarray, span: float) -> list[np.ndarray]:
+    """Walking group members on untimed routes walk at their group's slowest preferred speed, less what
+    they are ahead of the group's centre (more what they are behind), along the group's mean heading to
+    its goals, so that gaps close within one horizon; the social-groups loss alone let a member that
+    detoured round an obstacle trail by metres. Returns the paced members of each group."""
+    paced = []
+    index = {a.id: i for i, a in enumerate(scene.agents)}
+    for members in scene.groups:
+        m = np.array([index[g] for g in members
+                      if t.line[index[g]] is not None and t.walking[index[g]] and not t.timed[index[g]]
+                      and t.wait[index[g]] < 0], dtype=np.int64)
+        if len(m) < 2:
+            continue
+        heading = (t.goal[m] - start[m]).mean(0)
+        heading = heading / max(float(np.linalg.norm(heading)), 1e-9)
+        ahead = (start[m] - start[m].mean(0)) @ heading
+        slowest = min(max(scene.agents[k].speed, 0.1) for k in m)
+        t.speed[m] = np.clip(slowest - ahead / span, 0.5 * slowest, 1.5 * slowest)
+        paced.append(m)
+    return paced
+
+
 # ---------------------------------------------------------------- objectives from the scene
 
 
-def scene_objectives(scene: CrowdScene, raster: maps.WorldRaster, start: np.ndarray, time_now: float,
-                     reached: list[int], horizon: int, dt: float, generator: torch.Generator,
-                     value_fn: Optional[Callable] = None, steps: int = G.REFERENCE_STEPS) -> list[G.Objective]:
-    """The guidance of one planning call for a `steps`-step sampler; `reached[i]` = how many of agent i's
-    waypoints are done."""
+def scene_objectives(scene: CrowdScene, raster: maps.WorldRaster, plan: Targets, generator: torch.Generator,
+                     value_fn: Optional[Callable] = None, steps: int = G.REFERENCE_STEPS,
+                     cluster: Optional[np.ndarray] = None) -> list[G.Objective]:
+    """The guidance of one planning call for a `steps`-step sampler, aiming at `plan` (see `targets`):
+    the any-time loss on a goal within reach (the at-time loss where it is timed in the horizon), the
+    low-speed objective after arrival at the end of the route, the stay loss once there, and the route's
+    subgoal at the horizon's last step (at-time: it sets both where and how fast)."""
     g = scene.guidance
     weights = weights_for(steps, g.weights)  # given and default weights scaled alike (weights.py)
     n = len(scene.agents)
-    goal, step = np.zeros((n, 2)), np.zeros(n, dtype=np.int64)
-    v_pref = np.array([max(a.speed, 0.1) for a in scene.agents])
-    kind = np.zeros(n, dtype=np.int64)  # 0 none, 1 any-time, 2 at-time, 3 progress
-    done = np.zeros(n, dtype=bool)  # past the final waypoint: stay there (distance and speed at every step)
-    arrive = np.zeros(n, dtype=bool)  # heading for the final waypoint within the horizon: low speed after arrival
-    for i, a in enumerate(scene.agents):
-        if not g.waypoints or not a.waypoints:
-            continue
-        if reached[i] >= len(a.waypoints):  # done: stay at the last waypoint for the whole plan
-            goal[i], done[i] = a.waypoints[-1].position, True
-            continue
-        w = a.waypoints[reached[i]]
-        final = reached[i] == len(a.waypoints) - 1
-        goal[i] = w.position
-        dist = float(np.linalg.norm(goal[i] - start[i]))
-        if w.time is not None:
-            k = int(round((w.time - time_now) / dt)) - 1
-            if 0 <= k < horizon:
-                step[i], kind[i], arrive[i] = k, 2, final
-                continue
-            if k >= horizon:  # walk at the speed that arrives on time
-                v_pref[i] = max(dist / (w.time - time_now), 0.3)
-        kind[i] = 1 if dist < horizon * dt * v_pref[i] else 3
-        arrive[i] = final and kind[i] == 1
-    # Far goals: besides the progress hinge, aim at the point of the straight line to the goal that one
-    # horizon at the preferred speed reaches, so that progress does not drift sideways.
-    offset = goal - start
-    length = np.maximum(np.linalg.norm(offset, axis=1, keepdims=True), 1e-6)
-    subgoal = start + offset / length * np.minimum(length, horizon * dt * v_pref[:, None])
-    t_goal, t_step = torch.tensor(goal, dtype=torch.float32), torch.tensor(step)
-    t_subgoal = torch.tensor(subgoal, dtype=torch.float32)
-    t_vpref = torch.tensor(v_pref, dtype=torch.float32)
+    t_goal, t_step = torch.tensor(plan.goal, dtype=torch.float32), torch.tensor(plan.step)
+    t_route = torch.tensor(plan.route, dtype=torch.float32)
+    t_vpref = torch.tensor(plan.speed, dtype=torch.float32)
+    on = g.waypoints & (plan.target >= 0) & (plan.turn == 0)  # samples of a turning agent are turned, not guided
+    any_time, at_time = on & plan.reach & (plan.step < 0) & ~plan.done, on & (plan.step >= 0) & ~plan.done
+    done, arrive = on & plan.done, on & plan.final & plan.reach & ~plan.done
+    walking = on & plan.walking & ~plan.done
     objectives = []
-    mask = lambda k: torch.tensor(kind == k)
-    if (kind == 1).any():
+    mask = lambda m: torch.tensor(m)
+    if any_time.any():
         objectives.append(G.Objective("waypoint", weights["waypoint"],
-                                      lambda p: G.waypoint_any_time(p.positions, t_goal), mask(1)))
-    if (kind == 2).any():
+                                      lambda p: G.waypoint_any_time(p.positions, t_goal), mask(any_time)))
+    if at_time.any():
         objectives.append(G.Objective("waypoint_at_time", weights["waypoint"],
-                                      lambda p: G.waypoint_at_time(p.positions, t_goal, t_step), mask(2)))
+                                      lambda p: G.waypoint_at_time(p.positions, t_goal, t_step), mask(at_time)))
     if done.any():
         zero = torch.zeros(n, dtype=torch.long)
         objectives.append(G.Objective("waypoint_stay", weights["waypoint"],
-                                      lambda p: G.waypoint_stay(p.positions, p.speeds, t_goal, zero), torch.tensor(done)))
+                                      lambda p: G.waypoint_stay(p.positions, p.speeds, t_goal, zero), mask(done)))
     if arrive.any():
         # guidance only: a sample that never arrives has no arrival speed, so filtering by it would prefer
-        # missing the waypoint; the planner's stop (FinalStops) ends the samples that do arrive
+        # missing the waypoint; the planner's stop (Stops) ends the samples that do arrive
         objectives.append(G.Objective("arrival_speed", weights["waypoint"],
                                       lambda p: G.speed_after_arrival(p.positions, p.speeds, t_goal, REACHED),
-                                      torch.tensor(arrive), select=False))
-    if (kind == 3).any():
-        objectives.append(G.Objective("global_waypoint", weights["global_waypoint"],
-                                      lambda p: G.global_waypoint(p.positions, p.start, t_goal, t_vpref, p.dt),
-                                      mask(3)))
-        objectives.append(G.Objective("global_subgoal", weights["global_waypoint"],
-                                      lambda p: G.waypoint_any_time(p.positions, t_subgoal), mask(3)))
+                                      mask(arrive), select=False))
+    timed = walking & plan.timed
+    t_route_steps = torch.tensor(ROUTE_STEPS)
+    for name, weight, agents in (("route", weights["global_waypoint"], walking & ~timed),
+                                 ("timed_route", weights["waypoint"], timed)):  # as firm as a timed waypoint
+        if agents.any():
+            objectives.append(G.Objective(name, weight, lambda p: G.waypoint_path(p.positions, t_route, t_route_steps, ROUTE_SLACK),
+                                          mask(agents)))
     if g.agent_avoidance and n > 1:
         radii = torch.tensor(scene.radii(), dtype=torch.float32)
-        objectives.append(G.agent_avoidance(weights["agent_avoidance"], radii, g.social_distance))
+        # agents sent to one spot stand SPOT_MARGIN apart (the social distance would push all but a few
+        # of them out of reach of it, or make the choice prefer samples that walk past it)
+        cluster = np.full(n, -1) if cluster is None else cluster
+        buffer = np.where((cluster[:, None] >= 0) & (cluster[:, None] == cluster[None]), SPOT_MARGIN, g.social_distance)
+        objectives.append(G.agent_avoidance(weights["agent_avoidance"], radii, torch.tensor(buffer, dtype=torch.float32)))
     if g.obstacle_avoidance and (scene.obstacles or scene.walkable):
         size = torch.tensor(2 * scene.radii(), dtype=torch.float32)
         walkable = G.WalkableMap(raster)
@@ -281,10 +489,22 @@ def sampler_options(options: dict) -> SamplerOptions:
 @dataclass
 class _RunMemory:
     """What the plans of one run share: the scene's raster, the guidance's random generator (one stream over
-    every replan, so a run is seeded as a whole) and how many plans came before (each plan's sampling seed)."""
+    every replan, so a run is seeded as a whole), how many plans came before (each plan's sampling seed),
+    the routes round obstacles and where each agent stands at the end of its route."""
     raster: maps.WorldRaster
     generator: torch.Generator
+    walkable: G.WalkableMap
+    routes: Routes
+    spots: np.ndarray  # (N, 2)
+    cluster: np.ndarray  # (N,) the shared spot each agent stands at (-1: its own)
     plans: int = 0
+
+    @classmethod
+    def start(cls, scene: CrowdScene) -> "_RunMemory":
+        raster = maps.WorldRaster.from_scene(scene)
+        walkable = G.WalkableMap(raster)
+        return cls(raster, torch.Generator().manual_seed(scene.seed), walkable, Routes(scene),
+                   *stand_spots(scene, walkable))
 
 
 class TracePlanner:
@@ -309,16 +529,19 @@ class TracePlanner:
         dt, horizon = model_cfg.dt, model_cfg.horizon
         if abs(state.dt - dt) > 1e-9:
             raise ValueError(f"TRACE planner: the weights plan at {dt} s steps, the state is at {state.dt} s")
-        memory = state.planner_state if isinstance(state.planner_state, _RunMemory) else _RunMemory(
-            maps.WorldRaster.from_scene(scene), torch.Generator().manual_seed(scene.seed))
+        memory = state.planner_state if isinstance(state.planner_state, _RunMemory) else _RunMemory.start(scene)
         tracks = Tracks.of(state, model_cfg.history_frames)
         extent = np.repeat(2 * scene.radii()[:, None], 2, 1)
         reached = state.next_waypoints()
         ctx = build_context(tracks, extent, memory.raster, model_cfg.history_frames, dt)
         guided = self.options.mode != "none"
-        objectives = scene_objectives(scene, memory.raster, tracks.points[:, -1], state.time, reached, horizon, dt,
-                                      memory.generator, self.value_fn, len(self.schedule.timesteps)) if guided else []
-        stops = FinalStops(scene, reached, tracks.points[:, -1], tracks.headings[:, -1], dt)
+        start, start_heading = tracks.points[:, -1], tracks.headings[:, -1]
+        aims = targets(scene, memory.routes, memory.spots, start, state.time, reached, horizon, dt, start_heading)
+        objectives = scene_objectives(scene, memory.raster, aims, memory.generator, self.value_fn,
+                                      len(self.schedule.timesteps), memory.cluster) if guided else []
+        radii = scene.radii()
+        stops = Stops(aims, start, start_heading, tracks.speed, dt,
+                      lambda i, p: memory.walkable.clearance(p) >= radii[i] - CLEAR_TOLERANCE)
         use_stops = scene.guidance.waypoints and guided
         finalise = stops if use_stops else None
         if self.locked is not None:
@@ -332,24 +555,29 @@ class TracePlanner:
             speeds = np.where(stops.held[rows, result.chosen][:, None] <= np.arange(horizon), 0.0, speeds)
         extras = {"trace_chosen_sample": result.chosen, **{f"trace_loss_{k}": v for k, v in result.losses.items()}}
         return Plan(positions=pos, headings=head, dt=dt, speeds=speeds, extras=extras,
-                    planner_state=_RunMemory(memory.raster, memory.generator, memory.plans + 1))
+                    planner_state=dataclasses.replace(memory, plans=memory.plans + 1))
 
 
-class FinalStops:
-    """The sampler's `finalise` hook: `hold_at_final_waypoint` applied to every sample of every agent, so
-    the sample choice (and the other agents' avoidance in it) sees agents stopping where they will stop.
-    `held` (N, S): the first standing step of each sample (T where it does not stop)."""
+class Stops:
+    """The sampler's `finalise` hook: every sample of every agent edited the way it will be executed, before
+    the samples are scored and chosen (so the choice, and the other agents' avoidance in it, sees where
+    agents really go; `edit_path`). `held` (N, S): the first standing step at the end of the route of each
+    sample (T where it does not stop there)."""
 
-    def __init__(self, scene: CrowdScene, reached: list[int], start: np.ndarray, start_heading: np.ndarray, dt: float):
-        self.scene, self.reached, self.start, self.start_heading, self.dt = scene, reached, start, start_heading, dt
+    def __init__(self, plan: Targets, start: np.ndarray, start_heading: np.ndarray, start_speed: np.ndarray,
+                 dt: float, clear: Callable[[int, np.ndarray], np.ndarray]):
+        self.plan, self.start, self.start_heading, self.start_speed = plan, start, start_heading, start_speed
+        self.dt, self.clear = dt, clear
         self.held: Optional[np.ndarray] = None
 
     def __call__(self, plans: G.Plans) -> G.Plans:
         pos, head = plans.positions.numpy().copy(), plans.headings.numpy().copy()
         original = pos.copy()
         n, s = head.shape[:2]
-        self.held = np.stack([hold_at_final_waypoint(self.scene, self.reached, self.start, self.start_heading,
-                                                     pos[:, k], head[:, k], self.dt) for k in range(s)], 1)
+        self.held = np.array([[edit_path(self.plan, i, self.start[i], self.start_heading[i], self.start_speed[i],
+                                         pos[i, k], head[i, k], self.dt, lambda p, i=i: self.clear(i, p))
+                               for k in range(s)]
+                              for i in range(n)]).reshape(n, s)
         changed = ~np.all(pos == original, axis=(-1, -2))  # (N, S)
         speeds = plans.speeds.numpy().copy()
         if changed.any():
@@ -360,50 +588,112 @@ class FinalStops:
                        start=plans.start, dt=plans.dt)
 
 
-def hold_at_final_waypoint(scene: CrowdScene, reached: list[int], start: np.ndarray, start_heading: np.ndarray,
-                           pos: np.ndarray, head: np.ndarray, dt: float = 0.1) -> np.ndarray:
-    """In place: an agent heading for (or past) its final waypoint whose plan enters HOLD_RADIUS of it (or is
-    already inside) settles onto the waypoint from that step. A plan that passes the waypoint within
-    PASS_RADIUS and then walks away (the waypoint is taken by someone standing there, or guidance was too
-    weak to bend the path) settles instead onto its point of closest approach, as a walker stops next to
-    an occupied spot rather than walking on. Settling is a cubic Hermite curve from the velocity at that
-    step to rest on the target, lasting 2 gap / speed (constant deceleration along the line to it, so no
-    overshoot; speeds below SETTLE_SPEED count as SETTLE_SPEED), heading frozen, then standing still.
-    Returns per agent the first step at which it stands still (pos.shape[1] where not held)."""
-    horizon = pos.shape[1]
-    held = np.full(len(pos), horizon)
-    for i, a in enumerate(scene.agents):
-        if not a.waypoints or reached[i] < len(a.waypoints) - 1:
-            continue
-        goal = np.asarray(a.waypoints[-1].position, dtype=np.float64)
-        if np.linalg.norm(start[i] - goal) < HOLD_RADIUS:
-            k, target = -1, goal
-        else:
-            target = _settle_target(pos[i], goal)
-            if target is None:
-                continue
-            k = int(np.flatnonzero(np.linalg.norm(pos[i] - target, axis=-1) < HOLD_RADIUS)[0])
-        p0, h0 = (start[i], start_heading[i]) if k < 0 else (pos[i, k].copy(), head[i, k])
-        v0 = np.zeros(2) if k < 0 else (p0 - (pos[i, k - 1] if k > 0 else start[i])) / dt
-        gap = float(np.linalg.norm(target - p0))
-        duration = max(2 * gap / max(float(np.linalg.norm(v0)), SETTLE_SPEED), dt)
-        m = math.ceil(duration / dt)
-        u = np.clip(np.arange(1, horizon - k) / m, 0, 1)[:, None]
-        h10, h01 = u * (1 - u) ** 2, u * u * (3 - 2 * u)
-        pos[i, k + 1:] = p0 + (target - p0) * h01 + (m * dt) * v0 * h10
-        head[i, k + 1:] = h0
-        held[i] = min(horizon, k + 1 + m)
-    return held
+def edit_path(plan: Targets, i: int, start: np.ndarray, heading: float, speed: float, pos: np.ndarray,
+              head: np.ndarray, dt: float, clear: Callable[[np.ndarray], np.ndarray]) -> int:
+    """In place, agent i's sampled path (T, 2) / (T,) as it will be executed (guidance is soft: with the
+    bundled weights and 10 steps plans hover 0.5-0.8 m off a waypoint):
+    - facing away from its route: `turn_round` first (the model, fed a history walking away, only hovers);
+    - waiting at a timed waypoint: settle onto it and stand until its step, then the sample from there;
+    - heading for the end of its route: `settle` onto its stand spot;
+    - passing an intermediate waypoint (at its closest approach) or a timed one (at its step) within
+      SNAP_RADIUS: `bend` through it, so that it counts as reached and the route moves on.
+    Returns the first standing step at the end of the route (T where it does not stop there)."""
+    horizon = len(pos)
+    if plan.target[i] < 0:
+        return horizon
+    if plan.turn[i]:
+        turn_round(pos, head, start, heading, speed, plan.turn[i], dt)
+    if plan.wait[i] >= 0:
+        stand = min(int(plan.wait[i]) + 1, horizon)
+        walk, walk_head = pos[:horizon - stand] - start, head[:horizon - stand].copy()
+        gap = float(np.linalg.norm(plan.wait_at[i] - start))
+        settle(pos, head, start, heading, plan.wait_at[i], -1, dt, max(SETTLE_SPEED, 2 * gap / (stand * dt)))
+        pos[stand:], head[stand:] = plan.wait_at[i] + walk, walk_head
+        return horizon
+    if plan.final[i]:
+        goal = plan.goal[i]
+        if np.linalg.norm(start - goal) < HOLD_RADIUS:
+            return settle(pos, head, start, heading, goal, -1, dt)
+        d = np.linalg.norm(pos - goal, axis=-1)
+        if (d < HOLD_RADIUS).any():
+            return settle(pos, head, start, heading, goal, int(np.flatnonzero(d < HOLD_RADIUS)[0]), dt)
+        k = int(d.argmin())
+        if d[k] < PASS_RADIUS and d[k:].max() > d[k] + PASS_AWAY:  # passing by: turn in to the spot
+            return _unless_blocked(lambda: settle(pos, head, start, heading, goal, k, dt, plan.speed[i]),
+                                   pos, head, clear, horizon)
+    elif plan.step[i] >= 0:
+        _unless_blocked(lambda: bend(pos, head, start, heading, plan.goal[i], int(plan.step[i]), dt), pos, head, clear, None)
+    elif plan.reach[i]:
+        k = int(np.linalg.norm(pos - plan.goal[i], axis=-1).argmin())
+        _unless_blocked(lambda: bend(pos, head, start, heading, plan.goal[i], k, dt), pos, head, clear, None)
+    return horizon
 
 
-def _settle_target(path: np.ndarray, goal: np.ndarray) -> Optional[np.ndarray]:
-    """Where a plan (T, 2) should stop for its final waypoint: the waypoint once the plan enters HOLD_RADIUS;
-    the closest approach when it passes within PASS_RADIUS and then draws away by more than PASS_AWAY;
-    otherwise None (still on its way)."""
-    d = np.linalg.norm(path - goal, axis=-1)
-    if (d < HOLD_RADIUS).any():
-        return goal
-    k = int(d.argmin())
-    if d[k] < PASS_RADIUS and d[k:].max() > d[k] + PASS_AWAY:
-        return path[k].copy()
-    return None
+def _unless_blocked(edit: Callable, pos: np.ndarray, head: np.ndarray, clear: Callable, undone):
+    """Run an in-place path edit; undo it (returning `undone`) where it takes the path into an obstacle
+    that the sampled path kept clear of (a bend or a turn-in through a wall or round a corner)."""
+    before, before_head, was_clear = pos.copy(), head.copy(), clear(pos)
+    out = edit()
+    if (was_clear & ~clear(pos)).any():
+        pos[:], head[:] = before, before_head
+        return undone
+    return out
+
+
+def turn_round(pos: np.ndarray, head: np.ndarray, start: np.ndarray, heading: float, speed: float, angle: float,
+               dt: float = 0.1) -> None:
+    """In place: stop (at STOP_DECELERATION from `speed` along `heading`), turn by `angle` standing (at
+    TURN_RATE), then walk the sampled path turned by `angle` about its start and moved to where it stopped."""
+    horizon = len(pos)
+    v0 = speed * np.array([math.cos(heading), math.sin(heading)])
+    stop = math.ceil(speed / STOP_DECELERATION / dt)
+    turn = math.ceil(abs(angle) / TURN_RATE / dt)
+    c, s = math.cos(angle), math.sin(angle)
+    walk = (pos - start) @ np.array([[c, s], [-s, c]])  # the sample turned about its start
+    walk_head = head + angle
+    t = np.arange(1, stop + 1) * dt
+    braking = start + v0 * (t * (1 - t / (2 * stop * dt)))[:, None] if stop else np.zeros((0, 2))
+    stand = start + v0 * stop * dt / 2
+    spin = heading + angle * np.minimum(np.arange(1, turn + 1) / turn, 1)
+    path = np.concatenate([braking, np.repeat(stand[None], turn, 0), stand + walk])[:horizon]
+    pos[:] = path
+    head[:] = np.concatenate([np.full(stop, heading), spin, walk_head])[:horizon]
+
+
+def settle(pos: np.ndarray, head: np.ndarray, start: np.ndarray, heading: float, target: np.ndarray, k: int,
+           dt: float = 0.1, min_speed: float = SETTLE_SPEED) -> int:
+    """In place: from step k (-1: from the start, at rest) the path settles onto `target` along a cubic
+    Hermite curve from the velocity at k to rest, lasting 2 gap / speed (constant deceleration along the
+    line to it, so no overshoot; speeds below `min_speed` count as `min_speed`: a slow plan turning in
+    from metres away walks there), heading frozen, then stands still. Returns the first standing step."""
+    horizon = len(pos)
+    p0, h0 = (start, heading) if k < 0 else (pos[k].copy(), head[k])
+    v0 = np.zeros(2) if k < 0 else (p0 - (pos[k - 1] if k > 0 else start)) / dt
+    gap = float(np.linalg.norm(target - p0))
+    duration = max(2 * gap / max(float(np.linalg.norm(v0)), min_speed), dt)
+    m = math.ceil(duration / dt)
+    u = np.clip(np.arange(1, horizon - k) / m, 0, 1)[:, None]
+    h10, h01 = u * (1 - u) ** 2, u * u * (3 - 2 * u)
+    pos[k + 1:] = p0 + (target - p0) * h01 + (m * dt) * v0 * h10
+    head[k + 1:] = h0
+    return min(horizon, k + 1 + m)
+
+
+def bend(pos: np.ndarray, head: np.ndarray, start: np.ndarray, heading: float, target: np.ndarray, k: int,
+         dt: float = 0.1) -> None:
+    """In place: shift the path smoothly so that step k lies on `target` (the shift eases in from the start
+    and fades out over BEND_FADE steps after k), where the miss is within SNAP_RADIUS and needs no more
+    than MAX_BEND m/s of sideways speed (a larger one is left to the next plans); headings follow the motion."""
+    miss = target - pos[k]
+    if np.linalg.norm(miss) > min(SNAP_RADIUS, MAX_BEND * (k + 1) * dt):
+        return
+    t = np.arange(len(pos))
+    smooth = lambda u: np.clip(u, 0, 1) ** 2 * (3 - 2 * np.clip(u, 0, 1))
+    weight = np.where(t <= k, smooth((t + 1) / (k + 1)), 1 - smooth((t - k) / BEND_FADE))
+    pos += weight[:, None] * miss
+    step = np.diff(np.concatenate([start[None], pos]), axis=0)
+    last = heading
+    for j, (dx, dy) in enumerate(step):
+        if math.hypot(dx, dy) > MOVING:
+            last = math.atan2(dy, dx)
+        head[j] = last
