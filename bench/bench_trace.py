@@ -6,7 +6,7 @@ the bundled model with the faithful 100-step sampler and the fast strided ones (
 (ResNet-18 map branch, base-32 U-Net; random weights, timing only). The load average is printed at the
 start and end: times measured while the machine is busy are upper bounds.
 
-    python bench/bench_trace.py [--threads 2] [--steps-fast 10] [--repeat 2] [--all] [--only NAME,...]
+    python bench/bench_trace.py [--threads 2] [--steps-fast 10] [--repeat 2] [--all] [--only "NAME;NAME"]
 """
 from __future__ import annotations
 
@@ -92,13 +92,15 @@ def main(argv=None) -> int:
     p.add_argument("--repeat", type=int, default=2)
     p.add_argument("--skip-faithful-architecture", action="store_true")
     p.add_argument("--all", action="store_true", help="also the faithful architecture at 100 steps (minutes)")
-    p.add_argument("--only", help="comma-separated setting names to run (default: all)")
+    p.add_argument("--only", help="semicolon-separated setting names to run (default: all)")
     p.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one JSON setting in this process
     args = p.parse_args(argv)
     if args.one:
         print(json.dumps(run_one(json.loads(args.one))))
         return 0
+    old = {"solver": "ddpm", "eta": 1.0, "guidance_scale": 1.0}  # the strided DDPM sampler before the few-step one
     settings = [{"name": "bundled, fast", "steps": args.steps_fast},
+                {"name": "bundled, fast, old sampler", "steps": args.steps_fast, **old},
                 {"name": "bundled, fast, one index per scene", "steps": args.steps_fast, "selection": "scene"},
                 {"name": "bundled, fast, x0 gradient", "steps": args.steps_fast, "through_denoiser": False},
                 {"name": "bundled, fastest", "steps": 5},
@@ -106,7 +108,8 @@ def main(argv=None) -> int:
                 {"name": "bundled, faithful 100 steps", "steps": 100, "repeat": 1},
                 {"name": "whole 20 s scene, fast", "steps": args.steps_fast, "duration": 20.0, "repeat": 1},
                 {"name": "whole 20 s scene, 1 thread", "steps": args.steps_fast, "duration": 20.0, "repeat": 1,
-                 "threads": 1}]
+                 "threads": 1},
+                {"name": "whole 20 s scene, fastest", "steps": 5, "duration": 20.0, "repeat": 1}]
     if not args.skip_faithful_architecture:
         settings.append({"name": "faithful architecture, fast", "steps": args.steps_fast, "faithful_architecture": True,
                          "repeat": 1})
@@ -114,7 +117,7 @@ def main(argv=None) -> int:
             settings.append({"name": "faithful architecture, 100 steps", "steps": 100, "faithful_architecture": True,
                              "repeat": 1})
     if args.only:
-        wanted = {n.strip() for n in args.only.split(",")}
+        wanted = {n.strip() for n in args.only.split(";")}
         settings = [s for s in settings if s["name"] in wanted]
     print(f"TRACE plan: 20 agents x 20 samples, waypoint + obstacle + agent guidance, {args.threads} threads, "
           f"load average at start {os.getloadavg()[0]:.2f}")

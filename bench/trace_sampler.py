@@ -4,7 +4,8 @@ For each sampler setting (solver:steps[:eta], see `trace.sampler.SamplerOptions`
 ORCA-Maps test scenes (Table 1 protocol of `trace.evaluate`: 20 samples, one open-loop plan per scene,
 scored over 5 s, one sample index per scene with coupled losses):
 - quality with all three guidances (waypoint + obstacle + agent): waypoint error (m), obstacle and agent
-  collision rates, for TRACE (clean guidance + filtering), and optionally TRACE-Noisy and TRACE-Filter;
+  collision rates (disks, as the paper scores them; the old footprint-box obstacle score beside), for TRACE
+  (clean guidance + filtering), and optionally TRACE-Noisy and TRACE-Filter;
 - diversity: spread = mean distance of an agent's samples at 4 s to their mean, unguided ("free") and
   under all three guidances ("guided"), in metres;
 - wall time per scene of the guided row (the scenes have ~5 agents; see bench_trace.py for 20 agents).
@@ -28,10 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from trace_pace_addon.progress import Progress  # noqa: E402
-try:  # the Table 1 evaluation code moved from trace/evaluate.py into the evaluation package
-    from trace_pace_addon.evaluation import trace as E  # noqa: E402
-except ImportError:
-    from trace_pace_addon.trace import evaluate as E  # noqa: E402
+from trace_pace_addon.evaluation import trace_problems as E  # noqa: E402
 from trace_pace_addon.trace.diffusion import Schedule  # noqa: E402
 from trace_pace_addon.trace.planner import load_model  # noqa: E402
 from trace_pace_addon.trace.sampler import SamplerOptions  # noqa: E402
@@ -96,16 +94,17 @@ PAPER = {"clean": (0.211, 0.021, 0.009), "noisy": (0.236, 0.022, 0.017), "filter
 
 
 def table(results: list[tuple[Setting, dict]], modes: list[str]) -> list[str]:
-    lines = ["| method | sampler | waypoint err (m) | obstacle coll | agent coll | spread free (m) | spread guided (m) "
-             "| EMD speed / lon / lat | s per scene |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| method | sampler | waypoint err (m) | obstacle coll (disk) | agent coll (disk) | obstacle coll (box, old) "
+             "| spread free (m) | spread guided (m) | EMD speed / lon / lat | s per scene |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for mode in modes:
         for setting, r in results:
             m = r[mode]
-            lines.append(f"| {MODES[mode]} | {setting.label} | {m['guide_err']:.3f} | {m['obstacle']:.3f} | "
-                         f"{m['agent']:.3f} | {r['spread_free']:.3f} | {m['spread']:.3f} | "
+            lines.append(f"| {MODES[mode]} | {setting.label} | {m['guide_err']:.3f} | {m['obstacle_disk']:.3f} | "
+                         f"{m['agent_disk']:.3f} | {m['obstacle']:.3f} | {r['spread_free']:.3f} | {m['spread']:.3f} | "
                          f"{m['emd_speed']:.3f} / {m['emd_lon']:.3f} / {m['emd_lat']:.3f} | {m['seconds']:.2f} |")
         wp, obs, ag = PAPER[mode]
-        lines.append(f"| {MODES[mode]} | paper (Table 1, 100 steps) | {wp:.3f} | {obs:.3f} | {ag:.3f} | - | - | - | - |")
+        lines.append(f"| {MODES[mode]} | paper (Table 1, 100 steps) | {wp:.3f} | {obs:.3f} | {ag:.3f} | - | - | - | - | - |")
     return lines
 
 
@@ -120,6 +119,7 @@ def main(argv=None) -> int:
     p.add_argument("--noisy-factor", type=float, default=0.1, help="the released code: 1")
     p.add_argument("--weights")
     p.add_argument("--cache", default=str(REPO / "cache" / "samples_orca_maps_test.npz"))
+    p.add_argument("--orca-scenes", default=str(REPO / "cache" / "orca_maps" / "scenes_test.npz"))
     p.add_argument("--guidance-weights")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     modes = [m.strip() for m in args.rows.split(",")]
     model, cfg = load_model(args.weights)
-    scenes = E.load_eval_scenes(Path(args.cache), args.scenes)
+    scenes = E.with_obstacles(E.load_eval_scenes(Path(args.cache), args.scenes), Path(args.orca_scenes))
     agents = sum(len(s.gt) for s in scenes)
     print(f"{len(scenes)} ORCA-Maps test scenes ({agents} agents), {args.samples} samples, {args.threads} thread(s), "
           f"load average at start {os.getloadavg()[0]:.2f}", flush=True)
@@ -139,8 +139,8 @@ def main(argv=None) -> int:
         results.append((setting, r))
         for mode in modes:
             m = r[mode]
-            print(f"{MODES[mode]:12s} {setting.label:28s} wp {m['guide_err']:.3f} obs {m['obstacle']:.3f} "
-                  f"agent {m['agent']:.3f} spread free {r['spread_free']:.3f} guided {m['spread']:.3f} "
+            print(f"{MODES[mode]:12s} {setting.label:28s} wp {m['guide_err']:.3f} obs {m['obstacle_disk']:.3f} "
+                  f"(box {m['obstacle']:.3f}) agent {m['agent_disk']:.3f} spread free {r['spread_free']:.3f} guided {m['spread']:.3f} "
                   f"emd {m['emd_speed']:.3f}/{m['emd_lon']:.3f}/{m['emd_lat']:.3f} {m['seconds']:.2f} s/scene", flush=True)
     lines = table(results, modes)
     print("\n".join(lines))
