@@ -1,7 +1,9 @@
 """Reproducibility across thread counts (issue 14): the same scene and seed give the same TRACE plan with 1
-and 2 threads, bit for bit. With torch's own intra-op threading the first plan of this scene already
-differed by ~3 mm (GroupNorm's backward and the guidance losses' sums split by thread count), and
-replanning amplified that to metres."""
+and 2 threads, bit for bit. With torch's own intra-op threading the plans of this scene differed by up to
+1 mm (GroupNorm's backward and the guidance losses' sums split by thread count); over longer scenes the
+sample choice and replanning amplified such differences to metres."""
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -37,3 +39,15 @@ def test_a_scene_plans_identically_on_one_and_two_threads():
     one, two = results
     assert one.plan_positions.shape[1] == 45  # two plans: t = 0 and t = 2 s
     np.testing.assert_array_equal(one.plan_positions, two.plan_positions)
+
+
+def test_network_threads_follow_torch_capped_by_the_usable_cores():
+    from trace_pace_addon.trace.sampler import CHUNKS, default_workers
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert default_workers() == 1
+        torch.set_num_threads(64)
+        assert default_workers() == min(CHUNKS, len(os.sched_getaffinity(0)))
+    finally:
+        torch.set_num_threads(threads)
