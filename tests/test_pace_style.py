@@ -39,3 +39,32 @@ def test_the_judge_rewards_mocap_over_a_hunched_copy():
 def test_amp_reward_matches_pacer():
     logits = torch.tensor([0.0, 20.0, -20.0])
     np.testing.assert_allclose(style.amp_reward(logits).numpy(), [2 * np.log(2), -2 * np.log(1e-4), 0.0], atol=1e-4)
+
+
+def test_the_bundled_judge_prefers_motion_matching_to_the_trackers_walking():
+    from trace_pace_addon.motion.kinematic import animate
+    from trace_pace_addon.pace.follow import follow_plans
+    from trace_pace_addon.pace.reference import random_paths, random_shapes
+
+    torch.set_num_threads(1)
+    rng = np.random.default_rng(3)
+    pos, head = random_paths(rng, 2, 3.0, max_speed=1.5)
+    pos = pos + np.array([[0.0, 0.0], [40.0, 0.0]])[:, None]
+    shapes = random_shapes(rng, 2)
+    judge = style.StyleScore()
+    kinematic = judge.reward(animate(pos, head, 0.1, shapes, fps=30, seed=0))
+    physics = judge.reward(follow_plans(pos, head, 0.1, shapes, fps=30, seed=0))
+    assert kinematic > physics + 1.0
+
+
+def test_eval_pacer_reports_grazes_and_the_judges_reward():
+    from trace_pace_addon.evaluation import pacer
+
+    torch.set_num_threads(1)
+    options = pacer.PacerEvalOptions(agents=3, seconds=1.0, scenes=1, settings=("crowd",), plans=("procedural",))
+    rows = pacer.run(options, progress=lambda _: None)
+    assert [(r["plans"], r["motion"]) for r in rows] == [("procedural", "physics")]
+    row = rows[0]
+    assert 0.0 <= row["touched"] <= row["grazed"] <= 1.0 and np.isfinite(row["discrim"])
+    text = pacer.table(rows, options, "eval pacer")
+    assert "| grazed |" in text and f"{row['discrim']:.3f} (2.320)" in text

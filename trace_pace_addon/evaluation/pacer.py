@@ -9,11 +9,12 @@ Rows: the plans followed: "procedural" (PACER's own random training paths, blind
 agents), "orca" (the ORCA baseline's plans), "trace" (TRACE with the scene's guidance: waypoints, obstacle
 and agent avoidance), each by physics; and "orca, kinematic" (motion matching on the ORCA plans) as the
 reference for the style measures.
-Columns: fail rate (fell, or pelvis 0.5 m off its reference, or touched an obstacle or another agent: the
-paper's definition, with its parts), following error (mean pelvis distance from the plan, m), foot skating
-(mean horizontal speed of a foot in contact, cm per 30 Hz frame), joint-speed distance to the mocap set
-(mean over joints of |mean angular speed - mocap's|, rad/s), root assist (N). PACER's discriminator reward
-needs the AMP stage, which is not trained yet: its column says so.
+Columns: fail rate (fell, or pelvis 0.5 m off its reference, or pressed an obstacle or another agent harder
+than PACER's 50 N: the paper's definition, with its parts; "grazed" counts any touch), following error
+(mean pelvis distance from the plan, m), foot skating (mean horizontal speed of a foot in contact, cm per
+30 Hz frame), joint-speed distance to the mocap set (mean over joints of |mean angular speed - mocap's|,
+rad/s), root assist (N), and the discriminator reward of the style judge (pace/style.py: PACER's reward
+formula, our own frozen discriminator, so its scale is not the paper's).
 """
 from __future__ import annotations
 
@@ -28,6 +29,7 @@ from ..motion.kinematic import animate
 from ..motion.skeleton import quat_conj, quat_mul, quat_to_axis_angle
 from ..pace.follow import EVENT_KINDS, follow_plans
 from ..pace.reference import random_paths, random_shapes
+from ..pace.style import StyleScore
 from ..pace.terrains import training_terrain
 from ..pace.world import Obstacle3D
 from ..scene import CrowdScene
@@ -52,6 +54,7 @@ class PacerEvalOptions:
     settings: tuple[str, ...] = SETTINGS
     plans: tuple[str, ...] = PLANS
     policy: Optional[str] = None  # tracker weights; None = the bundled assets/pace/tracker.pt
+    style: Optional[str] = None  # style judge; None = the bundled assets/pace/style.pt
     trace_options: dict = field(default_factory=dict)  # the TRACE planner's options for the trace rows
 
     ALLOWED_PLANS: ClassVar[tuple[str, ...]] = PLANS
@@ -149,7 +152,7 @@ def following_error(root: np.ndarray, fps: float, plan: np.ndarray, plan_dt: flo
     return float(np.linalg.norm(root[:, idx, :2] - plan, axis=-1).mean())
 
 
-def physics_measures(extras: dict, motion: dict, mocap: np.ndarray) -> dict:
+def physics_measures(extras: dict, motion: dict, mocap: np.ndarray, judge: StyleScore) -> dict:
     """Fail rate and its parts, style measures and assist of one rollout, from its `physics_*` extras."""
     touched = np.zeros(len(extras["physics_fell"]), bool)
     contact = np.isin(extras["physics_event_kind"], [EVENT_KINDS.index("hit_obstacle"), EVENT_KINDS.index("hit_agent")])
@@ -157,13 +160,15 @@ def physics_measures(extras: dict, motion: dict, mocap: np.ndarray) -> dict:
     fell, lost = extras["physics_fell"], extras["physics_lost"]
     skating, joint = style_measures(motion, motion["foot_contacts"], mocap)
     return {"fail": float(np.mean(fell | lost | touched)), "fell": float(np.mean(fell)), "lost": float(np.mean(lost)),
-            "touched": float(np.mean(touched)), "skating": skating, "joint_speed": joint,
+            "touched": float(np.mean(touched)), "grazed": float(np.mean(extras["physics_contact_force_max"] > 0)),
+            "skating": skating, "joint_speed": joint, "discrim": judge.reward(motion),
             "assist_mean": float(np.mean(extras["physics_assist_force_mean"])),
             "assist_max": float(np.max(extras["physics_assist_force_max"]))}
 
 
 def run(options: PacerEvalOptions, progress=print) -> list[dict]:
     mocap = mocap_joint_speeds()
+    judge = StyleScore(options.style)
     rows: dict[tuple, list[dict]] = {}
     for kind in options.settings:
         for s in range(options.scenes):
@@ -177,7 +182,7 @@ def run(options: PacerEvalOptions, progress=print) -> list[dict]:
                 out = follow_plans(pos, head, 0.1, shapes, setting.heightfield, setting.obstacles, fps=30,
                                    seed=s, policy_path=options.policy)
                 rows.setdefault((kind, plan_kind, "physics"), []).append({
-                    **physics_measures(out["extras"], out, mocap),
+                    **physics_measures(out["extras"], out, mocap, judge),
                     "follow": following_error(out["root_positions"], 30.0, pos), "plan_s": planned,
                     "physics_s": float(out["timings"]["physics"])})
                 if plan_kind == "orca":
@@ -186,11 +191,18 @@ def run(options: PacerEvalOptions, progress=print) -> list[dict]:
                     skating_k, joint_k = style_measures(kin, kin["foot_contacts"][..., :4], mocap)
                     rows.setdefault((kind, "orca", "kinematic"), []).append({
                         "follow": following_error(kin["root_positions"], 30.0, pos), "skating": skating_k,
-                        "joint_speed": joint_k})
+                        "joint_speed": joint_k, "discrim": judge.reward(kin)})
                 progress(f"{kind} scene {s + 1}/{options.scenes}, {plan_kind}: fail "
                          f"{rows[(kind, plan_kind, 'physics')][-1]['fail']:.2f}")
     return [{"setting": k[0], "plans": k[1], "motion": k[2],
              **{m: float(np.nanmean([r[m] for r in v])) for m in v[0]}} for k, v in rows.items()]
+
+
+def judge_line(options: PacerEvalOptions) -> str:
+    info = StyleScore(options.style).info
+    held = info.get("held_out_mocap", {}), info.get("held_out_rollouts", {})
+    return (f"The judge scores held-out mocap {held[0].get('reward', float('nan')):.2f} and held-out tracker "
+            f"rollouts {held[1].get('reward', float('nan')):.2f}.")
 
 
 def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
@@ -202,21 +214,24 @@ def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
         f"Command: `{command}`", "",
         f"{options.scenes} scene(s) per setting x {options.agents} characters with random bodies, "
         f"{options.seconds:g} s each, seed {options.seed}. Fail = fell, or pelvis 0.5 m off its reference, or touched "
-        "an obstacle or another agent (the paper's definition); its parts are given. Following error: mean pelvis "
+        "an obstacle or another agent with more than 50 N (the paper's definition, PACER's contact threshold); its "
+        "parts are given, and 'grazed' counts agents that touched at all. Following error: mean pelvis "
         "distance from the plan (m). Skating: horizontal speed of a planted foot (cm per 30 Hz frame). Joint speed: "
         "mean over joints of |mean angular speed - the mocap clips'| (rad/s). Assist: root-assist force (N); the "
-        "target is zero. The discriminator reward needs the AMP stage, not trained yet.", "",
-        "| setting | plans | motion | fail (paper) | fell | lost | touched | follow err (paper) | skating | "
-        "joint speed | assist mean / max N | discrim (paper) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "target is zero. Discrim: mean AMP reward -2 log(1 - D) of our style judge (pace/style.py), trained on "
+        "mocap against the bundled tracker's walking: higher is more mocap-like; its scale is not the paper's "
+        f"discriminator's. {judge_line(options)}", "",
+        "| setting | plans | motion | fail (paper) | fell | lost | touched > 50 N | grazed | follow err (paper) | "
+        "skating | joint speed | assist mean / max N | discrim (paper) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         paper = PAPER.get((r["setting"], r["plans"])) if r["motion"] == "physics" else None
         pf = f" ({paper[0]:.3f})" if paper else ""
         pe = f" ({paper[1]:.3f})" if paper else ""
-        pd = f"- ({paper[2]:.3f})" if paper else "-"
+        pd = f"{f(r, 'discrim')}" + (f" ({paper[2]:.3f})" if paper else "")
         assist = f"{r['assist_mean']:.0f} / {r['assist_max']:.0f}" if "assist_mean" in r else "-"
         lines.append(f"| {r['setting']} | {r['plans']} | {r['motion']} | {f(r, 'fail')}{pf} | {f(r, 'fell')} | "
-                     f"{f(r, 'lost')} | {f(r, 'touched')} | {f(r, 'follow')}{pe} | {f(r, 'skating', 2)} | "
+                     f"{f(r, 'lost')} | {f(r, 'touched')} | {f(r, 'grazed')} | {f(r, 'follow')}{pe} | {f(r, 'skating', 2)} | "
                      f"{f(r, 'joint_speed', 2)} | {assist} | {pd} |")
     return "\n".join(lines) + "\n"

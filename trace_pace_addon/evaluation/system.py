@@ -13,17 +13,19 @@ import numpy as np
 
 from ..result import CrowdResult
 from ..scene import CrowdScene
-from .pacer import SETTINGS, PacerEvalOptions, Setting, make_setting, mocap_joint_speeds, physics_measures, plans_for
+from ..pace.style import StyleScore
+from .pacer import (SETTINGS, PacerEvalOptions, Setting, judge_line, make_setting, mocap_joint_speeds,
+                    physics_measures, plans_for)
 
 SYSTEM_ROWS = ("procedural", "orca", "trace_none", "trace", "trace_value")
 GUIDANCE = {"terrain": "waypoints", "obstacles": "obstacle_avoidance", "crowd": "agent_avoidance"}
-PAPER_SYSTEM = {  # Table 3 (fail, follow err, discrim) and Table 4 (waypoint err with / without value guidance)
-    ("terrain", "procedural"): (0.133, 0.680, None), ("terrain", "trace_none"): (0.093, 0.104, None),
-    ("terrain", "trace"): (0.107, 0.111, 0.541), ("terrain", "trace_value"): (0.100, 0.112, 0.481),
-    ("obstacles", "procedural"): (0.307, 0.948, None), ("obstacles", "trace_none"): (0.125, 0.093, None),
-    ("obstacles", "trace"): (0.063, 0.089, 1.065), ("obstacles", "trace_value"): (0.178, 0.113, 0.929),
-    ("crowd", "procedural"): (0.127, 0.371, None), ("crowd", "trace_none"): (0.087, 0.082, None),
-    ("crowd", "trace"): (0.013, 0.071, 0.248), ("crowd", "trace_value"): (0.053, 0.084, 0.175),
+PAPER_SYSTEM = {  # Tables 3 and 4: fail, follow err, waypoint err (Table 4), discrim reward
+    ("terrain", "procedural"): (0.133, 0.680, None, 1.950), ("terrain", "trace_none"): (0.093, 0.104, None, 1.887),
+    ("terrain", "trace"): (0.107, 0.111, 0.541, 2.113), ("terrain", "trace_value"): (0.100, 0.112, 0.481, 2.162),
+    ("obstacles", "procedural"): (0.307, 0.948, None, 2.278), ("obstacles", "trace_none"): (0.125, 0.093, None, 2.512),
+    ("obstacles", "trace"): (0.063, 0.089, 1.065, 2.521), ("obstacles", "trace_value"): (0.178, 0.113, 0.929, 2.609),
+    ("crowd", "procedural"): (0.127, 0.371, None, 2.320), ("crowd", "trace_none"): (0.087, 0.082, None, 2.374),
+    ("crowd", "trace"): (0.013, 0.071, 0.248, 2.402), ("crowd", "trace_value"): (0.053, 0.084, 0.175, 2.607),
 }
 
 
@@ -57,6 +59,7 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
     from ..pace.value import DEFAULT_VALUE, ValueGuidance
 
     mocap = mocap_joint_speeds()
+    judge = StyleScore(options.style)
     rows: dict[tuple, list[dict]] = {}
     for kind in options.settings:
         for s in range(options.scenes):
@@ -80,7 +83,7 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
                     result = pipeline.run_pipeline(scene, "orca" if row == "orca" else "trace", "physics",
                                                    planner_options=planner_options or None, policy=options.policy)
                 rows.setdefault((kind, row, "physics"), []).append({
-                    **physics_measures(result.extras, result.motion, mocap),
+                    **physics_measures(result.extras, result.motion, mocap, judge),
                     "follow": float(np.mean(result.extras["physics_reference_error"])),
                     "waypoint": float(np.linalg.norm(result.plan_positions[:, -1] - goals, axis=1).mean()),
                     "seconds": time.perf_counter() - start})
@@ -99,20 +102,23 @@ def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> 
         "trace_none: unguided TRACE; trace: waypoint guidance plus the setting's guidance (terrain: waypoints only; "
         "obstacles: obstacle avoidance; crowd: agent avoidance); trace_value: the same plus the tracker's task "
         "value (pace/value.py). Fail = fell, or pelvis 0.5 m off its reference, or touched an obstacle or another "
-        "agent. Following error: mean pelvis distance from the kinematic reference of the plan being followed (m). "
+        "agent with more than 50 N (PACER's contact threshold); 'grazed' counts any touch. Following error: mean pelvis distance from the kinematic reference of the plan being followed (m). "
         "Waypoint error: final position to the last waypoint (m). Paper numbers in brackets; the paper's TRACE row "
         "of Table 3 and the 'no' row of Table 4 differ for obstacles and crowd (0.063 / 0.220, 0.013 / 0.063 fail); "
-        "Table 3's is shown for trace, Table 4's 'yes' for trace_value.", "",
-        "| setting | plans | fail (paper) | fell | lost | touched | follow err (paper) | waypoint err (paper) | "
-        "skating | joint speed | assist mean / max N |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "Table 3's is shown for trace, Table 4's 'yes' for trace_value. Discrim: mean AMP reward of our style "
+        f"judge (pace/style.py; its scale is not the paper's discriminator's). {judge_line(options)}", "",
+        "| setting | plans | fail (paper) | fell | lost | touched > 50 N | grazed | follow err (paper) | "
+        "waypoint err (paper) | skating | joint speed | assist mean / max N | discrim (paper) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         paper = PAPER_SYSTEM.get((r["setting"], r["plans"]))
         pf = f" ({paper[0]:.3f})" if paper else ""
         pe = f" ({paper[1]:.3f})" if paper else ""
         pw = f" ({paper[2]:.3f})" if paper and paper[2] is not None else ""
+        pd = f" ({paper[3]:.3f})" if paper else ""
         lines.append(f"| {r['setting']} | {r['plans']} | {r['fail']:.3f}{pf} | {r['fell']:.3f} | {r['lost']:.3f} | "
-                     f"{r['touched']:.3f} | {r['follow']:.3f}{pe} | {r['waypoint']:.2f}{pw} | {r['skating']:.2f} | "
-                     f"{r['joint_speed']:.2f} | {r['assist_mean']:.0f} / {r['assist_max']:.0f} |")
+                     f"{r['touched']:.3f} | {r['grazed']:.3f} | {r['follow']:.3f}{pe} | {r['waypoint']:.2f}{pw} | "
+                     f"{r['skating']:.2f} | {r['joint_speed']:.2f} | {r['assist_mean']:.0f} / {r['assist_max']:.0f} | "
+                     f"{r['discrim']:.3f}{pd} |")
     return "\n".join(lines) + "\n"
