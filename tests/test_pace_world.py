@@ -132,3 +132,19 @@ def test_a_graze_is_weighed_apart_from_a_hit():
         forces.append(float(c.obstacle_force[0]))
         assert c.obstacle[0] == (forces[-1] > HIT_FORCE)
     assert 0.0 < forces[0] < HIT_FORCE < forces[1]
+
+
+@pytest.mark.parametrize("cap_scales, level, most", [(False, 0.25, 2.0), (True, 0.25, 0.5), (True, 0.0, 0.0)])
+def test_the_assist_cap_shrinks_with_the_level_when_asked(cap_scales, level, most):
+    from trace_pace_addon.pace.env import GRAVITY, Tracker
+    from trace_pace_addon.pace.reference import make_bank
+
+    shapes = [BodyShape()]
+    world = build_world(shapes)
+    bank = make_bank(shapes, 1, np.random.default_rng(0), seconds=2.0)
+    tracker = Tracker(world, bank, shapes, assist=level, cap_scales=cap_scales)
+    tracker.place(np.array([0]), np.array([0]), np.array([0]))
+    pos, quat, _, vel, angvel, _, _ = tracker.state()
+    force = tracker._apply_assist(tracker.clip, tracker.frame, pos - [0.0, 0.0, 1.0], quat, vel, angvel)  # 1 m low
+    weight = world.masses[0] * GRAVITY
+    assert force[0] == pytest.approx(most * weight, rel=1e-6)

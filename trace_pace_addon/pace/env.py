@@ -36,7 +36,7 @@ KEY_BODIES = tuple(JOINT_NAMES.index(n) for n in ("head", "left_wrist", "right_w
 ASSIST_KP, ASSIST_KD = 400.0, 40.0  # per kg: m/s^2 per metre, per m/s
 ASSIST_ROT_KP, ASSIST_ROT_KD = 300.0, 30.0  # N m per rad, per rad/s, for a 77 kg body
 GRAVITY = 9.81
-ASSIST_MAX_WEIGHTS = 2.0  # the assist force is capped at this many body weights
+ASSIST_MAX_WEIGHTS = 2.0  # the assist force is capped at this many body weights (times the level, see Tracker)
 _DEFAULT_SHAPE = BodyShape().to_array()
 _SHAPE_SCALE = np.array([0.15, 0.5, 0.05, 0.05, 0.05, 0.05, 0.05, 0.1, 0.05, 0.05], np.float32)
 
@@ -68,6 +68,7 @@ class EnvConfig:
     clip_seconds: float = 10.0
     max_speed: float = 2.0
     terrain_tiles: int = 0  # 0: flat ground; else a terrains.training_terrain of this many tiles a side
+    assist_cap_scales: bool = False  # the assist's force cap shrinks with its level (Tracker)
     seed: int = 0
 
 
@@ -75,13 +76,19 @@ class Tracker:
     """Humanoids of one world, each tracking a clip of a reference bank: observation, controls, state.
 
     Shared by training (`TrackingEnv`) and the rollout that turns plans into motion (`follow.py`).
+
+    `cap_scales`: the assist force is capped at `assist` x ASSIST_MAX_WEIGHTS body weights instead of a
+    fixed ASSIST_MAX_WEIGHTS. With a fixed cap, lowering the level only lowers the PD gains: a body that
+    sags further gets the same support back from the larger error (the first runs kept ~550 N, 0.7 body
+    weights, from level 0.5 down to 0.16), so the curriculum never took the support away.
     """
 
     OBS_SIZE = 1 + 6 + 6 + NUM_HINGES * 2 + 15 + NUM_HINGES + 3 + 1 + 6 + 3 + 15 + 10 + 1
     ACT_SIZE = NUM_HINGES
 
-    def __init__(self, world: World, bank: ReferenceBank, shapes, assist: float = 0.0):
+    def __init__(self, world: World, bank: ReferenceBank, shapes, assist: float = 0.0, cap_scales: bool = False):
         self.world, self.bank, self.shapes = world, bank, list(shapes)
+        self.cap_scales = cap_scales
         n = world.size
         self.shape_obs = np.stack([(s.to_array() - _DEFAULT_SHAPE) / _SHAPE_SCALE for s in self.shapes])
         self.clip = np.zeros(n, int)
@@ -146,7 +153,7 @@ class Tracker:
         torque = self.assist * (m / 77.0) * (ASSIST_ROT_KP * err + ASSIST_ROT_KD * (ref_ang_world - ang_world))
         # Never more than twice the body's weight (and the matching torque): a body blocked by a wall while its
         # reference walks on would otherwise be dragged through it by a force growing with the distance.
-        cap = ASSIST_MAX_WEIGHTS * m[:, 0] * GRAVITY
+        cap = ASSIST_MAX_WEIGHTS * m[:, 0] * GRAVITY * (self.assist if self.cap_scales else 1.0)
         norm = np.linalg.norm(force, axis=1)
         force *= np.minimum(1.0, cap / np.maximum(norm, 1e-9))[:, None]
         torque_norm = np.linalg.norm(torque, axis=1)
@@ -192,7 +199,7 @@ class TrackingEnv(Tracker):
         self.shapes = shapes
         world = build_world(shapes, heightfield=terrain, collide_agents=False)
         self.world = world
-        super().__init__(world, self._make_bank(), shapes, assist=1.0)
+        super().__init__(world, self._make_bank(), shapes, assist=1.0, cap_scales=config.assist_cap_scales)
         self.clips_of = [np.flatnonzero(self.bank.owner == k) for k in range(config.num_envs)]
         self.age = np.zeros(config.num_envs, int)
 

@@ -38,7 +38,7 @@ from ..terrain import Heightfield
 from .env import Tracker, heading_of_root
 from .humanoid import CONTROL_HZ, hinge_quaternions, pelvis_quaternion
 from .reference import bank_from_motion
-from .train import load_policy
+from .train import assist_cap_scales, load_policy
 from .world import Obstacle3D, build_world
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "pace"
@@ -85,6 +85,7 @@ class PhysicsSim:
                  obstacles: Sequence[Obstacle3D] = (), policy_path=None, seed: int = 0):
         self.policy, meta = load_tracker(policy_path)
         self.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
+        self.cap_scales = assist_cap_scales(meta)
         self.shapes = list(shapes)
         self.heightfield = heightfield or Heightfield.flat()
         self.seed = seed
@@ -113,7 +114,7 @@ class PhysicsSim:
         if not first and self.reference:
             motion = _blend_motion(self.reference, motion, int(round(BLEND * CONTROL_HZ)))
         bank = bank_from_motion(motion, np.arange(n), np.zeros((n, 1, 2)))
-        self.tracker = Tracker(self.world, bank, self.shapes, assist=self.assist)
+        self.tracker = Tracker(self.world, bank, self.shapes, assist=self.assist, cap_scales=self.cap_scales)
         self.tracker.clip[:] = np.arange(n)
         self.reference = motion
         if first:

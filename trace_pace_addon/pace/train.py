@@ -54,6 +54,7 @@ class TrainConfig:
     assist_step: float = 0.01
     assist_lower_below: float = 0.5
     assist_raise_above: float = 2.0
+    assist_cap_scales: bool = False  # the assist's force cap shrinks with its level (env.Tracker)
     total_samples: int = 200_000_000
     checkpoint_minutes: float = 5.0
     seed: int = 0
@@ -102,7 +103,7 @@ class WorkerPool:
             parent, child = ctx.Pipe()
             env_config = EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
                                    max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
-                                   seed=seed * 1000 + w)
+                                   assist_cap_scales=config.assist_cap_scales, seed=seed * 1000 + w)
             proc = ctx.Process(target=_worker, args=(child, env_config), daemon=True)
             proc.start()
             self.conns.append(parent)
@@ -207,6 +208,11 @@ def load_policy(path) -> tuple[ActorCritic, dict]:
                                "FILE") from None
     policy.eval()
     return policy, data
+
+
+def assist_cap_scales(meta: dict) -> bool:
+    """Whether a policy file was trained with the level-scaled assist cap (older files: the fixed cap)."""
+    return bool(json.loads(str(meta.get("train_config", "{}"))).get("assist_cap_scales", False))
 
 
 def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: Path | None = None) -> None:
@@ -334,10 +340,11 @@ ASSIST_LEVELS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.75, 1.0)
 CALIBRATION_FALLS = 0.1  # falls per 10 s of simulated time the run-time assist level must stay under
 
 
-def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 32, steps: int = 300, seed: int = 12345) -> dict:
+def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 32, steps: int = 300, seed: int = 12345,
+                     cap_scales: bool = False) -> dict:
     """The lowest assist level (not below the trained one) at which the policy falls less than
     CALIBRATION_FALLS times per 10 s on fresh random paths and bodies; falls and force at each level tried."""
-    env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=2, seed=seed))
+    env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=2, assist_cap_scales=cap_scales, seed=seed))
     tried = {}
     for level in [round(trained, 3)] + [a for a in ASSIST_LEVELS if a > trained + 1e-9]:
         env.assist = level
@@ -361,7 +368,7 @@ def bundle(run_dir: Path, assets: Path) -> dict:
     still falls now and then, which a rollout would show as falling characters."""
     data = torch.load(run_dir / "policy.pt", map_location="cpu", weights_only=True)
     policy = load_policy(run_dir / "policy.pt")[0]
-    calibration = calibrate_assist(policy, float(data["assist"]))
+    calibration = calibrate_assist(policy, float(data["assist"]), cap_scales=assist_cap_scales(data))
     assets.mkdir(parents=True, exist_ok=True)
     with (run_dir / "progress.csv").open() as f:
         rows = list(csv.reader(f))

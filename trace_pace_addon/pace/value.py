@@ -123,7 +123,9 @@ def _env_features(env: TrackingEnv) -> np.ndarray:
 def collect(policy_path, steps: int, envs: int, terrain_tiles: int, seed: int):
     from .follow import load_tracker
     policy, meta = load_tracker(policy_path)
-    env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=4, terrain_tiles=terrain_tiles, seed=seed))
+    from .train import assist_cap_scales
+    env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=4, terrain_tiles=terrain_tiles,
+                                assist_cap_scales=assist_cap_scales(meta), seed=seed))
     env.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
     obs = env.reset()
     feats, rewards, ends = [], [], []
