@@ -16,7 +16,7 @@ def test_demo_writes_scene_result_plots_and_usd(tmp_path, capsys):
     result = CrowdResult.load(tmp_path / "result.npz")
     assert result.agent_ids == scene.agent_ids and result.planner == "trace" and result.has_motion
     # the bundled TRACE model brings the crowd to its waypoints without collisions (seeded; 3 seeds of
-    # bench/trace_scene_quality.py: mean end distance 0.43 m, no collisions)
+    # docs/results/trace_scenes.md: mean end distance 0.43 m, no collisions)
     goals = np.array([a.waypoints[-1].position for a in scene.agents])
     ends = np.linalg.norm(result.plan_positions[:, -1] - goals, axis=-1)
     assert ends.mean() < 1.0 and agent_collision_rate(result.plan_positions, scene.radii()) == 0

@@ -14,7 +14,8 @@ from trace_pace_addon.scene import CrowdScene
 
 # Captured with one torch thread from the code before the loop existed (commit 1141cf3: `plan_trace` and
 # `plan_orca` through `pipeline.plan`), keys "<scene>_<planner>_positions|headings|extra_<name>". TRACE's
-# sample choice depends on float rounding, so the numbers hold for one thread on this torch build.
+# sample choice depends on float rounding, so the numbers hold for one thread on this torch build. The TRACE
+# entries were captured again with issue 12's planner (routes, stand spots, path edits), which plans differently.
 REFERENCE = Path(__file__).parent / "data" / "open_loop_reference.npz"
 
 

@@ -3,32 +3,31 @@
 Every agent is planned jointly (all agents x samples in one batch), one 5.2 s horizon from the state's
 present; the loop (`loop.py`) executes 2 s of it and replans from the executed state, whose motion
 becomes the new history (before t = 0 the history is the scene's `past`, or walking at the preferred
-speed). Waypoints: an agent's first unreached one (`CrowdState.next_waypoints`) is its target (timed
-and within the horizon: the at-time loss; untimed and within reach: the any-time
-loss; otherwise the global-waypoint progress loss, plus, a change from the reference, the any-time loss
-on the point one horizon along the straight line to it, which keeps far-goal progress from drifting
-sideways: on the demo scene it halved the mean distance of plan ends to the last waypoints, 4.1 -> 2.3 m).
+speed).
 
-Stopping at the last waypoint (an artist expects an agent to stop where its path ends, as the ORCA planner
-does). Two parts:
-- guidance: while an agent heads for its final waypoint within the horizon it keeps the any-time / at-time
-  loss and also gets a low-speed objective after arrival (`guidance.speed_after_arrival`: its speed at the
-  steps after the plan first comes within REACHED of the waypoint, that indicator detached so it never holds
-  a plan back); once the final waypoint is reached, the stay loss (`guidance.waypoint_stay`: distance to the
-  waypoint plus a speed term at every step), so its samples, which the other agents avoid, stand there;
-- a hard stop: guidance is soft (with the bundled weights and 10 steps the chosen plans hover 0.5-0.8 m from
-  a waypoint), so once a plan comes within HOLD_RADIUS of the final waypoint it is replaced from there by a
-  stop on the waypoint (`hold_at_final_waypoint`: a cubic from its velocity there to rest on the waypoint
-  with constant deceleration along the line to it, so no overshoot; heading frozen) and the agent stands
-  still. A plan that passes within PASS_RADIUS and walks away stops at its closest approach instead (the
-  waypoint is often taken by an agent already standing there). The stop is applied to every sample
-  before the samples are scored and chosen (`FinalStops`), so the choice, and the other agents' avoidance
-  in it, sees where agents will really stand. Holding at the closest approach within 0.3 m (tried first)
-  left most agents never held, as their plans rarely come that close.
+Where each agent heads (`targets`, issue 12; docs/results/trace_authored.md has the before/after
+benchmark): its first unreached waypoint (`CrowdState.next_waypoints`), reached along a route (`Routes`:
+the ORCA baseline's roadmap corners round obstacles, then the waypoints after it). The guidance holds the
+plan to the route's points at several steps of the horizon (`guidance.waypoint_path`, ROUTE_STEPS), walked
+at the preferred speed or, with a timed waypoint ahead, at the speed that arrives on time over the route's
+length (a timed route, never past a timed waypoint before its time); a waypoint within reach also gets the
+any-time loss (timed and in the horizon: the at-time loss). Head-on routes step to their right
+(`_keep_right`); walking groups share a pace and, bound for one place, a formation (`_pace_groups`).
+Agents whose final waypoints are too close to all stand on get stand spots around them (`stand_spots`),
+and stand closer to each other there than the social distance.
+
+Guidance is soft (with the bundled weights and 10 steps plans hover 0.5-0.8 m off a waypoint), so every
+sample is then edited as it will be executed (`Stops` -> `edit_path`), before the samples are scored and
+chosen, so the choice, and the other agents' avoidance in it, sees where agents really go: a plan that
+comes within HOLD_RADIUS of its stand spot settles onto it and stands (`settle`: a cubic to rest, no
+overshoot), one passing within PASS_RADIUS turns in to it; one passing an intermediate waypoint (or a
+timed one at its step) within SNAP_RADIUS is bent through it (`bend`), so that routes progress; an agent
+early at a timed waypoint waits on it until its time; one facing away from its route stops and turns
+round first (`turn_round`). An edit that would take a path into an obstacle is undone.
 
 Sample choice: with agent avoidance or groups on, the planner's default is the joint choice
 (`joint_selection`; the reference's one index per scene is `selection="scene"`). On the demo scene and
-a 20-agent crossing (`bench/trace_scene_quality.py`, docs/results/trace_scenes.md, 3 seeds) it took the
+a 20-agent crossing (docs/results/trace_scenes.md, 3 seeds, the planner before issue 12) it took the
 mean distance of plan ends to the last waypoints from 1.35 to 0.43 m (demo) and 1.83 to 0.39 m (crossing),
 and agent collisions from 0.4-0.6 to 0.
 """
@@ -69,7 +68,7 @@ BEND_FADE = 15  # steps over which a bend fades back into the sampled path after
 SPOT_MARGIN = 0.05  # metres between the discs of agents standing around one shared final waypoint
 MAX_SPEED = 2.0  # m/s: the fastest a timed waypoint may ask an agent to walk
 ROUTE_STEPS = (9, 19, 29, 39, 51)  # horizon steps at which plans are held to their route's points
-ROUTE_SLACK = 0.6  # metres off a route's point that cost nothing (room to step aside)
+ROUTE_SLACK = 0.4  # metres off a route's point that cost nothing (room to step aside)
 FORMATION = 2.0  # metres: group members whose goals lie this close to theirs' mean walk in formation
 TURN_AROUND = math.radians(100)  # an agent whose route starts further round than this from its heading turns first
 TURN_RATE = 3.0  # rad/s it turns at, standing
@@ -239,7 +238,7 @@ def stand_spots(scene: CrowdScene, walkable: "G.WalkableMap") -> tuple[np.ndarra
     than two radii plus the social distance), a spot of a hexagonal packing around their mean, two radii
     and SPOT_MARGIN apart (within 1 m of it for up to seven agents) and clear of obstacles. Agents take spots
     in the order they should arrive (straight-line time), each the free spot nearest the centre, ties to
-    the side it comes from, so early arrivals do not stand in the way of later ones."""
+    the far side from where it comes, so early arrivals do not stand in the way of later ones."""
     n = len(scene.agents)
     spots = np.array([a.waypoints[-1].position if a.waypoints else a.position for a in scene.agents], float)
     radii = scene.radii()
@@ -263,7 +262,7 @@ def stand_spots(scene: CrowdScene, walkable: "G.WalkableMap") -> tuple[np.ndarra
         for m in np.argsort(eta, kind="stable"):
             side = came[m] - centre
             side = side / max(float(np.linalg.norm(side)), 1e-9)
-            cost = np.linalg.norm(slots - centre, axis=1) + 0.1 * np.linalg.norm(slots - (centre + side * spacing), axis=1)
+            cost = np.linalg.norm(slots - centre, axis=1) + 0.1 * np.linalg.norm(slots - (centre - side * spacing), axis=1)
             k = int(np.argmin(np.where(free, cost, np.inf)))
             free[k] = False
             spots[members[m]] = slots[k]
@@ -306,12 +305,13 @@ class Targets:
 
 
 def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndarray, time_now: float,
-            reached: list[int], horizon: int, dt: float, headings: Optional[np.ndarray] = None) -> Targets:
-    """Per agent: its first unreached waypoint (a final one is its stand spot), whether it is within the
-    horizon, and a subgoal on the route (roadmap corners round obstacles, then the waypoints after it) at
-    the distance the horizon walks: at the preferred speed, or, with a timed waypoint ahead, at the speed
-    that arrives on time over the route's length (a timed subgoal). An agent standing within HOLD_RADIUS of
-    a timed waypoint before its time waits there (`wait`), aiming meanwhile at the waypoint after it."""
+            reached: list[int], horizon: int, dt: float, headings: Optional[np.ndarray] = None,
+            clear: Optional[Callable[[np.ndarray], np.ndarray]] = None) -> Targets:
+    """Per agent: its first unreached waypoint (a final one is its stand spot), whether it is within reach
+    of the horizon, and the route's points at ROUTE_STEPS (see the module docstring). An agent within
+    HOLD_RADIUS of a timed waypoint well before its time waits there (`wait`), aiming meanwhile at the
+    waypoint after it; one whose route starts more than TURN_AROUND from its `headings` turns round first.
+    `clear(points (..., 2)) -> (...)` bool: where a body may stand (group formations keep to it)."""
     n, span = len(scene.agents), horizon * dt
     t = Targets(target=np.full(n, -1), goal=start.copy(), reach=np.zeros(n, bool), step=np.full(n, -1),
                 final=np.zeros(n, bool), done=np.zeros(n, bool), walking=np.zeros(n, bool),
@@ -364,13 +364,39 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
             ahead = np.minimum(ahead, arcs[timed - k])
         t.route[i] = [along(line, d) for d in ahead]
         t.line[i] = line
+    _keep_right(scene, t, start)
     for m in _pace_groups(scene, t, start, span):
         for i in m:
             t.route[i] = [along(t.line[i], d) for d in (np.asarray(ROUTE_STEPS) + 1) * dt * t.speed[i]]
         offset = t.goal[m] - t.goal[m].mean(0)
         if np.linalg.norm(offset, axis=1).max() <= FORMATION:  # one destination: walk it in formation
-            t.route[m] = t.route[m].mean(0) + offset[:, None]
+            formation = t.route[m].mean(0) + offset[:, None]  # (M, K, 2)
+            # where routes part round an obstacle their mean runs into it: there each keeps its own
+            ok = np.ones(formation.shape[:2], bool) if clear is None else clear(formation)
+            t.route[m] = np.where(ok[..., None], formation, t.route[m])
     return t
+
+
+def _keep_right(scene: CrowdScene, t: Targets, start: np.ndarray) -> None:
+    """Agents whose routes meet head-on in the horizon (closer than two radii plus the social distance,
+    walking opposite ways; routes read every 0.2 s between their points) each move all their route points
+    to their right by what is missing, so that both pass on the same side (held to one line each, agent
+    avoidance alone lost to the route: head-on collisions in a corridor)."""
+    walking = np.flatnonzero(t.walking & (t.turn == 0))
+    if len(walking) < 2:
+        return
+    steps = np.concatenate([[-1], ROUTE_STEPS])
+    fine = np.arange(0, steps[-1] + 1, 2)
+    knots = np.concatenate([start[walking, None], t.route[walking]], 1)  # (W, K + 1, 2)
+    path = np.stack([np.stack([np.interp(fine, steps, k[:, d]) for d in range(2)], -1) for k in knots])  # (W, F, 2)
+    way = t.route[walking, -1] - start[walking]
+    way = way / np.maximum(np.linalg.norm(way, axis=1, keepdims=True), 1e-9)
+    right = np.stack([way[:, 1], -way[:, 0]], -1)
+    radii = scene.radii()[walking]
+    need = radii[:, None] + radii[None] + scene.guidance.social_distance  # (W, W)
+    gap = np.linalg.norm(path[:, None] - path[None], axis=-1).min(-1)  # (W, W) closest approach
+    meet = (gap < need) & ((way @ way.T) < -0.5)
+    t.route[walking] += (np.maximum(need - gap, 0) * meet).max(axis=1)[:, None, None] * right[:, None]
 
 
 def _pace_groups(scene: CrowdScene, t: Targets, start: np.ndarray, span: float) -> list[np.ndarray]:
@@ -404,7 +430,9 @@ def scene_objectives(scene: CrowdScene, raster: maps.WorldRaster, plan: Targets,
     """The guidance of one planning call for a `steps`-step sampler, aiming at `plan` (see `targets`):
     the any-time loss on a goal within reach (the at-time loss where it is timed in the horizon), the
     low-speed objective after arrival at the end of the route, the stay loss once there, and the route's
-    subgoal at the horizon's last step (at-time: it sets both where and how fast)."""
+    points (`route`; `timed_route`, as firm as a waypoint, where a timed waypoint sets its speed).
+    `cluster` (N,): the shared stand spot of each agent (-1 none), whose agents avoid each other at
+    SPOT_MARGIN instead of the social distance."""
     g = scene.guidance
     weights = weights_for(steps, g.weights)  # given and default weights scaled alike (weights.py)
     n = len(scene.agents)
@@ -536,10 +564,11 @@ class TracePlanner:
         ctx = build_context(tracks, extent, memory.raster, model_cfg.history_frames, dt)
         guided = self.options.mode != "none"
         start, start_heading = tracks.points[:, -1], tracks.headings[:, -1]
-        aims = targets(scene, memory.routes, memory.spots, start, state.time, reached, horizon, dt, start_heading)
+        radii = scene.radii()
+        aims = targets(scene, memory.routes, memory.spots, start, state.time, reached, horizon, dt, start_heading,
+                       lambda p: memory.walkable.clearance(p) >= radii.max())
         objectives = scene_objectives(scene, memory.raster, aims, memory.generator, self.value_fn,
                                       len(self.schedule.timesteps), memory.cluster) if guided else []
-        radii = scene.radii()
         stops = Stops(aims, start, start_heading, tracks.speed, dt,
                       lambda i, p: memory.walkable.clearance(p) >= radii[i] - CLEAR_TOLERANCE)
         use_stops = scene.guidance.waypoints and guided
