@@ -4,7 +4,8 @@ Prints wall time and peak memory (RSS) per setting, each in a fresh subprocess s
 the bundled model with the faithful 100-step sampler and the fast strided ones (the solvers of
 `trace.sampler`), the whole 20 s scene (9 plans, replanning every 2 s), and the faithful architecture
 (ResNet-18 map branch, base-32 U-Net; random weights, timing only). The load average is printed at the
-start and end: times measured while the machine is busy are upper bounds.
+start and after each setting: times measured while the machine is busy are upper bounds; the process's CPU
+time beside them depends less on the load (on idle cores the wall time is at least CPU time / threads).
 
     python bench/bench_trace.py [--threads 2] [--steps-fast 10] [--repeat 2] [--all] [--only "NAME;NAME"]
 """
@@ -46,6 +47,8 @@ def run_one(setting: dict) -> dict:
     import resource
     import tempfile
 
+    import numpy as np
+
     from dataclasses import replace
 
     import torch
@@ -76,13 +79,14 @@ def run_one(setting: dict) -> dict:
         return run(scene, planner, PlanFollower())
 
     plan_once(bench_scene(), steps=2)  # warm-up (model load, allocator)
-    times = []
+    times, cpu = [], []
     for _ in range(setting["repeat"]):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         pos = plan_once(scene).plan_positions
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {**setting, "seconds": min(times), "all_seconds": times, "peak_rss_mb": peak_mb, "shape": list(pos.shape)}
+    return {**setting, "seconds": min(times), "all_seconds": times, "cpu_seconds": cpu[int(np.argmin(times))], "peak_rss_mb": peak_mb, "shape": list(pos.shape)}
 
 
 def main(argv=None) -> int:
@@ -129,7 +133,8 @@ def main(argv=None) -> int:
             continue
         r = json.loads(out.stdout.strip().splitlines()[-1])
         print(f"{r['name']:34s} steps {r['steps']:3d}, {r['threads']} thread(s): {r['seconds']:7.2f} s per scene "
-              f"({r['seconds'] / 20:.3f} s per agent), peak RSS {r['peak_rss_mb']:.0f} MB, "
+              f"({r['seconds'] / 20:.3f} s per agent), CPU {r.get('cpu_seconds', float('nan')):.2f} s, "
+              f"peak RSS {r['peak_rss_mb']:.0f} MB, "
               f"load average {os.getloadavg()[0]:.2f}", flush=True)
     return 0
 

@@ -1,8 +1,11 @@
-"""Guided sampling: every agent x sample of a scene in one batched denoiser call per step.
+"""Guided sampling: every agent x sample of a scene in one batched denoiser pass per step (in CHUNKS fixed
+blocks shared by a thread pool, so a seed gives the same plan on any thread count).
 
 Modes: "clean" (the reference default: gradient of J on the predicted clean trajectory, taken through
 the denoiser with respect to the noisy actions, applied to x0 before the posterior), "noisy" (gradient
 at the posterior mean), "filter" (no gradients, only the choice of sample), "none" (sample 0).
+Solvers (diffusion.Stepper): at the training schedule's K steps the reference's DDPM; below it, by default,
+DDIM with eta 0.5 and half the guidance step (FEW_STEPS; measured in docs/results/trace_sampler.md).
 """
 from __future__ import annotations
 
