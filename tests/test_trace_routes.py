@@ -120,3 +120,15 @@ def test_agents_sent_to_one_spot_gather_round_it_without_overlapping_with_the_bu
         torch.set_num_threads(threads)
     assert np.linalg.norm(ends - [2.0, 0.0], axis=1).max() < 1.0
     assert np.linalg.norm(ends[:, None] - ends[None], axis=-1)[np.triu_indices(3, 1)].min() > 0.6
+
+
+def test_chosen_plans_that_still_overlap_are_separated_where_a_free_sample_exists():
+    x = np.linspace(0, 2, 20)
+    a = np.stack([x, np.zeros(20)], -1)
+    positions = np.stack([np.stack([a, a + [0, 3]]), np.stack([a + [0, 0.3], a + [0, 1.0]])])  # (2 agents, 2 samples)
+    losses = np.array([[0.0, 1.0], [0.0, 5.0]])  # the overlapping pair is each agent's best by its losses
+    chosen = P.separate(positions, losses, np.array([0, 0]), np.array([0.3, 0.3]))
+    assert chosen.tolist() == [0, 1]  # the later agent steps 1 m aside
+    stuck = positions.copy()
+    stuck[1, 1], stuck[0, 1] = a + [0, 0.2], a + [0, 0.1]  # neither has a free sample: the choice stays
+    assert P.separate(stuck, losses, np.array([0, 0]), np.array([0.3, 0.3])).tolist() == [0, 0]

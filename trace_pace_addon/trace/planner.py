@@ -73,6 +73,7 @@ FORMATION = 2.0  # metres: group members whose goals lie this close to theirs' m
 TURN_AROUND = math.radians(100)  # an agent whose route starts further round than this from its heading turns first
 TURN_RATE = 3.0  # rad/s it turns at, standing
 STOP_DECELERATION = 2.0  # m/s^2 it stops at before turning
+SEPARATE_STEPS = 20  # plan steps (the part the loop executes before replanning) kept free of overlaps
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
             "selection": "joint"}
@@ -577,6 +578,8 @@ class TracePlanner:
             objectives, finalise = self.locked.pin_trace(state, horizon, objectives, finalise)
         result = sample(self.model, self.schedule, ctx, objectives, self.options, seed=scene.seed * 1000 + memory.plans,
                         progress=progress, finalise=finalise)
+        if guided and scene.guidance.agent_avoidance and self.locked is None:
+            result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii())
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
@@ -585,6 +588,39 @@ class TracePlanner:
         extras = {"trace_chosen_sample": result.chosen, **{f"trace_loss_{k}": v for k, v in result.losses.items()}}
         return Plan(positions=pos, headings=head, dt=dt, speeds=speeds, extras=extras,
                     planner_state=dataclasses.replace(memory, plans=memory.plans + 1))
+
+
+def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radii: np.ndarray,
+             steps: int = SEPARATE_STEPS) -> np.ndarray:
+    """The chosen samples (N,) changed where two chosen plans still overlap (centres closer than the two
+    radii) in their first `steps`: one agent of the pair (the later, else the earlier) takes its
+    lowest-loss sample (`losses` (N, S)) that overlaps no other chosen plan there, where it has one. The
+    joint choice minimises a soft sum, in which a route or a timed waypoint can outweigh an overlap."""
+    chosen = chosen.copy()
+    near = positions[:, :, :steps]  # (N, S, steps, 2)
+    rows = np.arange(len(chosen))
+    need = radii[:, None] + radii[None]
+    for _ in range(len(chosen)):
+        plans = near[rows, chosen]  # (N, steps, 2)
+        gap = np.linalg.norm(plans[:, None] - plans[None], axis=-1).min(-1) + np.eye(len(chosen)) * 1e9
+        overlap = np.argwhere(np.triu(gap < need))
+        if not len(overlap):
+            break
+        fixed = False
+        for i, j in overlap:
+            for k in (j, i):
+                others = np.delete(rows, k)
+                d = np.linalg.norm(near[k][:, None] - plans[others][None], axis=-1).min(-1)  # (S, N - 1)
+                free = (d >= need[k, others]).all(-1)
+                if free.any():
+                    chosen[k] = int(np.flatnonzero(free)[np.argmin(losses[k][free])])
+                    fixed = True
+                    break
+            if fixed:
+                break
+        if not fixed:
+            break
+    return chosen
 
 
 class Stops:
