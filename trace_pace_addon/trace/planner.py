@@ -579,7 +579,9 @@ class TracePlanner:
         result = sample(self.model, self.schedule, ctx, objectives, self.options, seed=scene.seed * 1000 + memory.plans,
                         progress=progress, finalise=finalise)
         if guided and scene.guidance.agent_avoidance and self.locked is None:
-            result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii())
+            off = result.losses.get("obstacle_avoidance")
+            allowed = None if off is None else off <= off[np.arange(len(off)), result.chosen][:, None]
+            result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii(), allowed)
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
@@ -591,11 +593,12 @@ class TracePlanner:
 
 
 def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radii: np.ndarray,
-             steps: int = SEPARATE_STEPS) -> np.ndarray:
+             allowed: Optional[np.ndarray] = None, steps: int = SEPARATE_STEPS) -> np.ndarray:
     """The chosen samples (N,) changed where two chosen plans still overlap (centres closer than the two
     radii) in their first `steps`: one agent of the pair (the later, else the earlier) takes its
-    lowest-loss sample (`losses` (N, S)) that overlaps no other chosen plan there, where it has one. The
-    joint choice minimises a soft sum, in which a route or a timed waypoint can outweigh an overlap."""
+    lowest-loss sample (`losses` (N, S)) that overlaps no other chosen plan there, where it has one among
+    the `allowed` (N, S) (the planner: no closer to obstacles than its choice). The joint choice minimises
+    a soft sum, in which a route or a timed waypoint can outweigh an overlap."""
     chosen = chosen.copy()
     near = positions[:, :, :steps]  # (N, S, steps, 2)
     rows = np.arange(len(chosen))
@@ -611,7 +614,7 @@ def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radi
             for k in (j, i):
                 others = np.delete(rows, k)
                 d = np.linalg.norm(near[k][:, None] - plans[others][None], axis=-1).min(-1)  # (S, N - 1)
-                free = (d >= need[k, others]).all(-1)
+                free = (d >= need[k, others]).all(-1) & (True if allowed is None else allowed[k])
                 if free.any():
                     chosen[k] = int(np.flatnonzero(free)[np.argmin(losses[k][free])])
                     fixed = True
