@@ -1,6 +1,6 @@
 """Reproducibility across thread counts (issue 14): the same scene and seed give the same TRACE plan with 1
 and 2 threads, bit for bit. With torch's own intra-op threading the plans of this scene differed by up to
-1 mm (GroupNorm's backward and the guidance losses' sums split by thread count); over longer scenes the
+1 mm (GroupNorm's backward, at least, splits its sums by thread count); over longer scenes the
 sample choice and replanning amplified such differences to metres."""
 import os
 

@@ -133,8 +133,8 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
 
     The same seed gives the same result on any number of threads: every torch op runs on one thread, and
     the network's passes are split into CHUNKS fixed blocks of the batch that `workers` threads (default:
-    torch's thread count) share. With torch's own threading, float sums (GroupNorm's backward, the
-    guidance losses' reductions) were split by thread count: 1 and 2 threads gave plans mm apart, which
+    torch's thread count) share. With torch's own threading, float sums (GroupNorm's backward at least)
+    were split by thread count: 1 and 2 threads gave plans mm apart, which
     the sample choice and replanning amplified to metres (docs/results/trace_sampler.md)."""
     workers = default_workers() if workers is None else workers
     before = torch.get_num_threads()
