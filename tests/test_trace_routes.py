@@ -132,3 +132,10 @@ def test_chosen_plans_that_still_overlap_are_separated_where_a_free_sample_exist
     stuck = positions.copy()
     stuck[1, 1], stuck[0, 1] = a + [0, 0.2], a + [0, 0.1]  # neither has a free sample: the choice stays
     assert P.separate(stuck, losses, np.array([0, 0]), np.array([0.3, 0.3])).tolist() == [0, 0]
+    # ... unless one of them may yield: agent 1, crossing agent 0's path, waits (at half pace it still meets it)
+    cross = np.stack([np.stack([a, a + [0, 0.1]]),
+                      np.stack([np.stack([np.ones(20), -1.1 + 0.11 * np.arange(1, 21)], -1)] * 2)])
+    chosen = P.separate(cross, losses, np.array([0, 0]), np.array([0.3, 0.3]), start=np.array([[0.0, 0.0], [1.0, -1.1]]))
+    assert chosen.tolist() == [0, 0]
+    np.testing.assert_allclose(cross[1, 0], [[1.0, -1.1]] * 20)  # standing where it is
+    assert np.linalg.norm(cross[0, 0] - cross[1, 0], axis=-1).min() >= 0.6

@@ -73,6 +73,7 @@ FORMATION = 2.0  # metres: group members whose goals lie this close to theirs' m
 TURN_AROUND = math.radians(100)  # an agent whose route starts further round than this from its heading turns first
 TURN_RATE = 3.0  # rad/s it turns at, standing
 STOP_DECELERATION = 2.0  # m/s^2 it stops at before turning
+YIELD_PACES = (0.5, 0.0)  # fractions of its plan's pace an agent slows to, to let another pass
 SEPARATE_STEPS = 20  # plan steps (the part the loop executes before replanning) kept free of overlaps
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
@@ -581,7 +582,8 @@ class TracePlanner:
         if guided and scene.guidance.agent_avoidance and self.locked is None:
             off = result.losses.get("obstacle_avoidance")
             allowed = None if off is None else off <= off[np.arange(len(off)), result.chosen][:, None]
-            result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii(), allowed)
+            result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii(), allowed,
+                                     start=start, speeds=result.speeds)
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
@@ -593,12 +595,15 @@ class TracePlanner:
 
 
 def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radii: np.ndarray,
-             allowed: Optional[np.ndarray] = None, steps: int = SEPARATE_STEPS) -> np.ndarray:
+             allowed: Optional[np.ndarray] = None, steps: int = SEPARATE_STEPS, start: Optional[np.ndarray] = None,
+             speeds: Optional[np.ndarray] = None) -> np.ndarray:
     """The chosen samples (N,) changed where two chosen plans still overlap (centres closer than the two
     radii) in their first `steps`: one agent of the pair (the later, else the earlier) takes its
     lowest-loss sample (`losses` (N, S)) that overlaps no other chosen plan there, where it has one among
-    the `allowed` (N, S) (the planner: no closer to obstacles than its choice). The joint choice minimises
-    a soft sum, in which a route or a timed waypoint can outweigh an overlap."""
+    the `allowed` (N, S) (the planner: no closer to obstacles than its choice); where neither has one and
+    `start` (N, 2) is given, one of them yields: its chosen plan, in place in `positions` (and `speeds`),
+    walked at half speed or not at all (YIELD_PACES), where that frees it. The joint choice minimises a
+    soft sum, in which a route or a timed waypoint can outweigh an overlap."""
     chosen = chosen.copy()
     near = positions[:, :, :steps]  # (N, S, steps, 2)
     rows = np.arange(len(chosen))
@@ -621,9 +626,32 @@ def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radi
                     break
             if fixed:
                 break
+            fixed = start is not None and any(_yield(positions, speeds, chosen, start, k, need, steps) for k in (j, i))
+            if fixed:
+                break
         if not fixed:
             break
     return chosen
+
+
+def _yield(positions: np.ndarray, speeds: Optional[np.ndarray], chosen: np.ndarray, start: np.ndarray, k: int,
+           need: np.ndarray, steps: int) -> bool:
+    """Agent k's chosen plan walked slower (YIELD_PACES, in place) where that keeps its first `steps` clear
+    of every other chosen plan; False where no pace does."""
+    rows = np.arange(len(chosen))
+    others = np.delete(rows, k)
+    path = np.concatenate([start[k][None], positions[k, chosen[k]]])  # from the present
+    horizon = len(path) - 1
+    for pace in YIELD_PACES:
+        at = pace * np.arange(1, horizon + 1)
+        slow = np.stack([np.interp(at, np.arange(horizon + 1), path[:, d]) for d in range(2)], -1)
+        gap = np.linalg.norm(slow[None, :steps] - positions[others, chosen[others], :steps], axis=-1).min(-1)
+        if (gap >= need[k, others]).all():
+            positions[k, chosen[k]] = slow
+            if speeds is not None:
+                speeds[k, chosen[k]] *= pace
+            return True
+    return False
 
 
 class Stops:
