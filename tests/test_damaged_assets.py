@@ -198,7 +198,7 @@ def test_pace_bundle_records_its_files_in_the_manifest(bundled_copy, tmp_path, m
     train.export_policy(ActorCritic(4, 2, (8,)), run / "policy.pt",
                         {"assist": 0.5, "samples": 100, "hours": 0.1, "train_config": json.dumps({"lr": 1e-4})})
     (run / "progress.csv").write_text("epoch,samples,assist_force_mean,falls_per_10s\n1,100,20.0,0.5\n")
-    monkeypatch.setattr(train, "calibrate_assist", lambda policy, level: {"level": level, "tried": []})  # no rollouts
+    monkeypatch.setattr(train, "calibrate_assist", lambda policy, level, **_: {"level": level, "tried": []})  # no rollouts
     monkeypatch.setattr(train, "plot_progress", lambda log, png: png)
     train.bundle(run, bundled_copy / "pace")
     load_tracker(bundled_copy / "pace" / "tracker.pt")

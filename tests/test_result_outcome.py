@@ -278,8 +278,9 @@ def test_summary_lines_per_agent():
     lines = summary_lines(r, scene)
     assert lines[0] == ("outcome (executed paths): 1 of 2 waypoints reached; 2 of 3 agents collided with an agent, "
                         "1 with an obstacle; 1 fell")
-    # a: (1, 0) within 0.5 m at t = 0.5 s; b comes at it: 2.4 - 2t < 0.6 m (two radii) from t = 1.0 s
-    assert lines[1].startswith("  a: reached 1 of 2 waypoints (#1 0.5 s (due 1.5 s)); missed #2 (9.0, 0.0) by 7.00 m; "
+    # a: (1, 0) within 0.5 m from t = 0.5 s, but a timed waypoint (due 1.5 s) counts from 0.5 s before its
+    # time, so at 1.0 s; b comes at it: 2.4 - 2t < 0.6 m (two radii) from t = 1.0 s
+    assert lines[1].startswith("  a: reached 1 of 2 waypoints (#1 1.0 s (due 1.5 s)); missed #2 (9.0, 0.0) by 7.00 m; "
                                "collisions 1 with agents (b at 1.0 s), 0 with obstacles; no falls")
     assert lines[2].startswith("  b: no waypoints; collisions 1 with agents (a at 1.0 s)")
     assert lines[3] == ("  c: no waypoints; collisions 0 with agents, 1 with obstacles (obstacle 0 at 0.3 s); "
