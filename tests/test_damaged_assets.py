@@ -5,6 +5,7 @@ import os
 import shutil
 
 import numpy as np
+import torch
 import pytest
 
 from trace_pace_addon import assets_check
@@ -108,8 +109,9 @@ def test_flipped_bits_in_a_bundled_file_are_refused_by_its_loader(bundled_copy):
     make_planner("trace", {"weights": str(weights)})  # intact copies load
     load_value(bundled_copy / "pace" / "value.pt")
     _flip_bits(weights)
-    load_model(weights)  # what the checksum is for: torch alone accepts the damaged weights
+    torch.load(weights, weights_only=True)  # what the checksum is for: torch alone accepts the damaged weights
     _refused(lambda: make_planner("trace", {"weights": str(weights)}), "trace/trace.pt")
+    _refused(lambda: load_model(weights), "trace/trace.pt")  # the evaluation's and training --init's way in
     for rel, load in (("motion/motion_db.npz", load_database), ("pace/tracker.pt", load_tracker),
                       ("pace/value.pt", load_value)):
         _flip_bits(bundled_copy / rel)

@@ -47,11 +47,8 @@ def make_planner(planner: str = "orca", planner_options: Optional[dict] = None, 
         from .orca import OrcaPlanner
         return OrcaPlanner(horizon=REPLAN_HORIZON if replanning else None)
     if planner == "trace":
-        from .assets_check import verify_asset
-        from .trace.planner import DEFAULT_WEIGHTS_FILE, TracePlanner
-        weights = Path(options.get("weights") or DEFAULT_WEIGHTS_FILE)  # trace.planner loads them with the config beside
-        for path in (weights, weights.with_name("config.json")):
-            verify_asset(path)
+        from .trace.planner import TracePlanner, load_model
+        load_model(options.get("weights"))  # damaged or missing weights are refused here, before any work
         return TracePlanner(options=options)
     raise PipelineError(f"planner: unknown planner {planner!r} (choose from {', '.join(PLANNERS)})")
 

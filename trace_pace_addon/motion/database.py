@@ -223,6 +223,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     db = build_database(args.mocap)
     db.save(Path(args.out))
+    from ..assets_check import update_checksums
+    update_checksums(Path(args.out).parent)  # a database built into assets/ passes verify_asset on load
     print(f"{len(db.valid)} frames from {len(db.clip_names)} clips (with mirrors) -> {args.out} "
           f"({Path(args.out).stat().st_size / 1e6:.1f} MB)")
     return 0

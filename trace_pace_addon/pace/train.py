@@ -233,6 +233,8 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
         print(f"resumed from {checkpoint}: epoch {state['epoch']}, {state['samples']:,} samples, "
               f"assist {state['assist']:.3f}", flush=True)
     elif init is not None:  # a fresh machine: go on from the bundled policy (its optimiser state is not kept)
+        from ..assets_check import verify_asset
+        verify_asset(init)  # --init assets/pace/tracker.pt: a damaged bundle must not seed a run
         policy.load_state_dict(load_policy(init)[0].state_dict())
         saved = torch.load(init, map_location="cpu", weights_only=True)
         state.update(samples=int(saved["samples"]), seconds=float(saved["hours"]) * 3600, assist=float(saved["assist"]),

@@ -93,6 +93,9 @@ def load_model(weights: Optional[str | Path] = None) -> tuple[TraceModel, TraceC
     config = path.with_name("config.json")
     if not config.is_file():
         raise FileNotFoundError(f"TRACE config not found: {config} (it sits beside the weights file)")
+    from ..assets_check import verify_asset
+    for bundled in (path, config):  # every reader of TRACE weights (planner, evaluation, training --init)
+        verify_asset(bundled)
     return _load(str(path.resolve()), path.stat().st_mtime)
 
 

@@ -73,6 +73,8 @@ class Trainer:
         torch.manual_seed(tc.seed)
         self.model = build_model(cfg)
         if init is not None:
+            from ..assets_check import verify_asset
+            verify_asset(init)  # --init assets/trace/...: a damaged bundle must not seed a run
             state = torch.load(init, weights_only=True)
             self.model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
         self.ema = copy.deepcopy(self.model).requires_grad_(False)
