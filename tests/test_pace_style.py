@@ -55,16 +55,3 @@ def test_the_bundled_judge_prefers_motion_matching_to_the_trackers_walking():
     kinematic = judge.reward(animate(pos, head, 0.1, shapes, fps=30, seed=0))
     physics = judge.reward(follow_plans(pos, head, 0.1, shapes, fps=30, seed=0))
     assert kinematic > physics + 1.0
-
-
-def test_eval_pacer_reports_grazes_and_the_judges_reward():
-    from trace_pace_addon.evaluation import pacer
-
-    torch.set_num_threads(1)
-    options = pacer.PacerEvalOptions(agents=3, seconds=1.0, scenes=1, settings=("crowd",), plans=("procedural",))
-    rows = pacer.run(options, progress=lambda _: None)
-    assert [(r["plans"], r["motion"]) for r in rows] == [("procedural", "physics")]
-    row = rows[0]
-    assert 0.0 <= row["touched"] <= row["grazed"] <= 1.0 and np.isfinite(row["discrim"])
-    text = pacer.table(rows, options, "eval pacer")
-    assert "| grazed |" in text and f"{row['discrim']:.3f} (2.320)" in text

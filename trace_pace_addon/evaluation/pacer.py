@@ -55,6 +55,7 @@ class PacerEvalOptions:
     plans: tuple[str, ...] = PLANS
     policy: Optional[str] = None  # tracker weights; None = the bundled assets/pace/tracker.pt
     style: Optional[str] = None  # style judge; None = the bundled assets/pace/style.pt
+    radius: float = 0.3  # agents' disc radius in the settings' scenes (the planners' clearance)
     trace_options: dict = field(default_factory=dict)  # the TRACE planner's options for the trace rows
 
     ALLOWED_PLANS: ClassVar[tuple[str, ...]] = PLANS
@@ -65,6 +66,8 @@ class PacerEvalOptions:
             bad = set(getattr(self, name)) - set(allowed)
             if bad:
                 raise ValueError(f"--{name}: unknown {', '.join(sorted(bad))} (choose from {', '.join(allowed)})")
+        if not 0.05 <= self.radius <= 0.6:
+            raise ValueError(f"--radius: {self.radius:g} m is outside 0.05-0.6 m (starts lie 1.2 m apart)")
 
 
 @dataclass
@@ -90,7 +93,9 @@ def _free(point, polygons, margin):
     return all(Polygon(p).distance(Point(point)) > margin for p in polygons)
 
 
-def make_setting(kind: str, agents: int, seconds: float, rng: np.random.Generator) -> Setting:
+def make_setting(kind: str, agents: int, seconds: float, rng: np.random.Generator, radius: float = 0.3) -> Setting:
+    """The setting's scene; `radius` is every agent's disc, the clearance planners keep (starts lie 1.2 m
+    apart and 0.8 m off the obstacles, so up to 0.6 m is valid)."""
     half = {"terrain": 14.0, "obstacles": 14.0, "crowd": 6.0}[kind]
     polygons = _boxes(rng, 7, half) if kind == "obstacles" else []
     starts: list[np.ndarray] = []
@@ -105,7 +110,8 @@ def make_setting(kind: str, agents: int, seconds: float, rng: np.random.Generato
             if _free(goal, polygons, 0.8) and np.linalg.norm(goal - p) > 4.0:
                 break
         spec.append({"id": f"agent{i}", "position": p.tolist(), "heading": float(np.arctan2(*(goal - p)[::-1])),
-                     "speed": float(rng.uniform(1.0, 1.5)), "waypoints": [{"position": goal.tolist()}]})
+                     "speed": float(rng.uniform(1.0, 1.5)), "waypoints": [{"position": goal.tolist()}],
+                     "body": {"radius": radius}})
     scene = CrowdScene.from_dict({"version": 1, "duration": seconds, "fps": 30, "seed": int(rng.integers(1 << 30)),
                                   "agents": spec, "obstacles": [{"polygon": p, "height": 2.0} for p in polygons]})
     terrain = training_terrain(rng, tiles=5) if kind == "terrain" else None
@@ -173,7 +179,7 @@ def run(options: PacerEvalOptions, progress=print) -> list[dict]:
     for kind in options.settings:
         for s in range(options.scenes):
             rng = np.random.default_rng((options.seed, SETTINGS.index(kind), s))
-            setting = make_setting(kind, options.agents, options.seconds, rng)
+            setting = make_setting(kind, options.agents, options.seconds, rng, options.radius)
             shapes = random_shapes(rng, options.agents)
             for plan_kind in options.plans:
                 start = time.perf_counter()
@@ -213,7 +219,7 @@ def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
         "# PACER evaluation (the paper's Table 3 settings)", "",
         f"Command: `{command}`", "",
         f"{options.scenes} scene(s) per setting x {options.agents} characters with random bodies, "
-        f"{options.seconds:g} s each, seed {options.seed}. Fail = fell, or pelvis 0.5 m off its reference, or touched "
+        f"{options.seconds:g} s each, seed {options.seed}, agent discs {options.radius:g} m. Fail = fell, or pelvis 0.5 m off its reference, or touched "
         "an obstacle or another agent with more than 50 N (the paper's definition, PACER's contact threshold); its "
         "parts are given, and 'grazed' counts agents that touched at all. Following error: mean pelvis "
         "distance from the plan (m). Skating: horizontal speed of a planted foot (cm per 30 Hz frame). Joint speed: "

@@ -33,7 +33,8 @@ def _system_scene(setting: Setting, kind: str, row: str, rng) -> CrowdScene:
     """The setting's scene with the row's guidance: none, or waypoints plus the setting's own guidance."""
     data = setting.scene.to_dict()
     for a in data["agents"]:
-        a["body"] = {"height": float(rng.uniform(1.5, 1.95)), "gender": str(rng.choice(["female", "male"]))}
+        a["body"] = {**a.get("body", {}), "height": float(rng.uniform(1.5, 1.95)),
+                     "gender": str(rng.choice(["female", "male"]))}
     flags = {"waypoints": row != "trace_none", "obstacle_avoidance": False, "agent_avoidance": False,
              "social_groups": False}
     if row != "trace_none":
@@ -64,7 +65,7 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
     for kind in options.settings:
         for s in range(options.scenes):
             rng = np.random.default_rng((options.seed, SETTINGS.index(kind), s))
-            setting = make_setting(kind, options.agents, options.seconds, rng)
+            setting = make_setting(kind, options.agents, options.seconds, rng, options.radius)
             goals = np.array([a.waypoints[-1].position for a in setting.scene.agents])
             for row in options.plans:
                 scene = _system_scene(setting, kind, row, np.random.default_rng((options.seed, s)))
@@ -96,7 +97,8 @@ def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> 
     lines = [
         "# The full system: TRACE plans, PACER-style physics follows, TRACE replans (the paper's Tables 3 and 4)", "",
         f"Command: `{command}`", "",
-        f"{options.scenes} scene(s) per setting x {options.agents} characters, {options.seconds:g} s, seed {options.seed}. "
+        f"{options.scenes} scene(s) per setting x {options.agents} characters, {options.seconds:g} s, seed {options.seed}, "
+        f"agent discs {options.radius:g} m. "
         "Planner rows run the closed loop (plan 5.2 s, simulate 2 s, replan from the simulated bodies); "
         "procedural paths (PACER's training distribution, blind to obstacles and agents) are followed open loop. "
         "trace_none: unguided TRACE; trace: waypoint guidance plus the setting's guidance (terrain: waypoints only; "
