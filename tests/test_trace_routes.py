@@ -132,6 +132,10 @@ def test_chosen_plans_that_still_overlap_are_separated_where_a_free_sample_exist
     stuck = positions.copy()
     stuck[1, 1], stuck[0, 1] = a + [0, 0.2], a + [0, 0.1]  # neither has a free sample: the choice stays
     assert P.separate(stuck, losses, np.array([0, 0]), np.array([0.3, 0.3])).tolist() == [0, 0]
+    # ... but where one of them has a sample that overlaps less, it takes that one (a jam eased)
+    eased = stuck.copy()
+    eased[1, 1] = a + [0, 0.5]
+    assert P.separate(eased, losses, np.array([0, 0]), np.array([0.3, 0.3])).tolist() == [0, 1]
     # ... unless one of them may yield: agent 1, crossing agent 0's path, waits (at half pace it still meets it)
     cross = np.stack([np.stack([a, a + [0, 0.1]]),
                       np.stack([np.stack([np.ones(20), -1.1 + 0.11 * np.arange(1, 21)], -1)] * 2)])

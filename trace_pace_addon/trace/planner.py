@@ -75,6 +75,7 @@ TURN_RATE = 3.0  # rad/s it turns at, standing
 STOP_DECELERATION = 2.0  # m/s^2 it stops at before turning
 YIELD_PACES = (0.5, 0.0)  # fractions of its plan's pace an agent slows to, to let another pass
 SEPARATE_STEPS = 20  # plan steps (the part the loop executes before replanning) kept free of overlaps
+DEPTH_GAIN = 0.01  # metres of summed overlap depth a jam's easing step must remove
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
             "selection": "joint"}
@@ -605,7 +606,8 @@ def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radi
     lowest-loss sample (`losses` (N, S)) that overlaps no other chosen plan there, where it has one among
     the `allowed` (N, S) (the planner: no closer to obstacles than its choice); where neither has one and
     `start` (N, 2) is given, one of them yields: its chosen plan, in place in `positions` (and `speeds`),
-    walked at half speed or not at all (YIELD_PACES), where that frees it. The joint choice minimises a
+    walked at half speed or not at all (YIELD_PACES), where that frees it; where nothing frees any pair (a
+    jam), one agent takes what overlaps the others less (`_ease`). The joint choice minimises a
     soft sum, in which a route or a timed waypoint can outweigh an overlap."""
     chosen = chosen.copy()
     near = positions[:, :, :steps]  # (N, S, steps, 2)
@@ -632,22 +634,29 @@ def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radi
             fixed = start is not None and any(_yield(positions, speeds, chosen, start, k, need, steps) for k in (j, i))
             if fixed:
                 break
+        # a jam (every agent's way out blocked by a third, as where two flows meet in a corridor): one agent
+        # takes the sample or pace that overlaps the others least, where that is less than its plan does
+        fixed = fixed or any(_ease(positions, speeds, losses, chosen, allowed, start, k, need, steps)
+                             for i, j in overlap for k in (j, i))
         if not fixed:
             break
     return chosen
+
+
+def _slowed(path: np.ndarray, start: np.ndarray, pace: float) -> np.ndarray:
+    """A plan's path (T, 2) walked from `start` at `pace` times its speed."""
+    path = np.concatenate([start[None], path])
+    at = pace * np.arange(1, len(path))
+    return np.stack([np.interp(at, np.arange(len(path)), path[:, d]) for d in range(2)], -1)
 
 
 def _yield(positions: np.ndarray, speeds: Optional[np.ndarray], chosen: np.ndarray, start: np.ndarray, k: int,
            need: np.ndarray, steps: int) -> bool:
     """Agent k's chosen plan walked slower (YIELD_PACES, in place) where that keeps its first `steps` clear
     of every other chosen plan; False where no pace does."""
-    rows = np.arange(len(chosen))
-    others = np.delete(rows, k)
-    path = np.concatenate([start[k][None], positions[k, chosen[k]]])  # from the present
-    horizon = len(path) - 1
+    others = np.delete(np.arange(len(chosen)), k)
     for pace in YIELD_PACES:
-        at = pace * np.arange(1, horizon + 1)
-        slow = np.stack([np.interp(at, np.arange(horizon + 1), path[:, d]) for d in range(2)], -1)
+        slow = _slowed(positions[k, chosen[k]], start[k], pace)
         gap = np.linalg.norm(slow[None, :steps] - positions[others, chosen[others], :steps], axis=-1).min(-1)
         if (gap >= need[k, others]).all():
             positions[k, chosen[k]] = slow
@@ -655,6 +664,32 @@ def _yield(positions: np.ndarray, speeds: Optional[np.ndarray], chosen: np.ndarr
                 speeds[k, chosen[k]] *= pace
             return True
     return False
+
+
+def _ease(positions: np.ndarray, speeds: Optional[np.ndarray], losses: np.ndarray, chosen: np.ndarray,
+          allowed: Optional[np.ndarray], start: Optional[np.ndarray], k: int, need: np.ndarray, steps: int) -> bool:
+    """Agent k's sample (among the `allowed`) or pace (YIELD_PACES, in place, where `start` is given) whose
+    first `steps` overlap the other chosen plans least (summed depth below the two radii), taken where
+    that is less than its chosen plan's; False where none is. Every step lowers the pairs' total depth,
+    so `separate` ends."""
+    others = np.delete(np.arange(len(chosen)), k)
+    theirs = positions[others, chosen[others], :steps]
+    depth = lambda paths: np.maximum(need[k, others] - np.linalg.norm(
+        paths[:, None, :steps] - theirs[None], axis=-1).min(-1), 0).sum(-1)
+    now = depth(positions[k, chosen[k]][None])[0]
+    samples = np.where(True if allowed is None else allowed[k], depth(positions[k]), np.inf)
+    slow = np.stack([_slowed(positions[k, chosen[k]], start[k], pace) for pace in YIELD_PACES]) if start is not None else None
+    paces = depth(slow) if slow is not None else np.full(len(YIELD_PACES), np.inf)
+    if min(samples.min(), paces.min()) > now - DEPTH_GAIN:
+        return False
+    if samples.min() <= paces.min():
+        chosen[k] = int(np.flatnonzero(samples == samples.min())[np.argmin(losses[k][samples == samples.min()])])
+    else:
+        best = int(np.argmin(paces))
+        positions[k, chosen[k]] = slow[best]
+        if speeds is not None:
+            speeds[k, chosen[k]] *= YIELD_PACES[best]
+    return True
 
 
 class Stops:
