@@ -387,13 +387,19 @@ def test_worker_seed_bounded(tmp_path, worker_main, capsys):
     assert "--seed" in json.loads(capsys.readouterr().out.splitlines()[-1])["error"]
 
 
-def test_worker_confines_scene_files_unless_allowed(tmp_path, worker_main, capsys):
+def _scene_reaching_outside(tmp_path):
+    """s/scene.json whose terrain is ../h.npy, a file beside its folder."""
     (tmp_path / "s").mkdir()
     np.save(tmp_path / "h.npy", np.zeros((3, 3)))
     d = base()
     d["terrain"] = {"heightfield": "../h.npy"}
     scene = tmp_path / "s" / "scene.json"
     scene.write_text(json.dumps(d))
+    return scene
+
+
+def test_worker_confines_scene_files_unless_allowed(tmp_path, worker_main, capsys):
+    scene = _scene_reaching_outside(tmp_path)
     assert worker_main("--scene", scene, "--out", tmp_path / "r.npz") == 1
     assert "outside the scene's folder" in capsys.readouterr().out
     assert worker_main("--scene", scene, "--out", tmp_path / "r.npz", "--allow-outside-files") == 0
@@ -800,12 +806,7 @@ def test_cli_truncated_weights_are_one_line(tmp_path, capsys):
 def test_cli_allow_outside_files(tmp_path, capsys):
     from trace_pace_addon.cli import main
 
-    (tmp_path / "s").mkdir()
-    np.save(tmp_path / "h.npy", np.zeros((3, 3)))
-    d = base()
-    d["terrain"] = {"heightfield": "../h.npy"}
-    scene = tmp_path / "s" / "scene.json"
-    scene.write_text(json.dumps(d))
+    scene = _scene_reaching_outside(tmp_path)
     assert main(["validate", str(scene)]) == 2
     assert "--allow-outside-files" in capsys.readouterr().err
     assert main(["validate", str(scene), "--allow-outside-files"]) == 0

@@ -172,36 +172,47 @@ def physics_measures(extras: dict, motion: dict, mocap: np.ndarray, judge: Style
             "assist_max": float(np.max(extras["physics_assist_force_max"]))}
 
 
+def scenes_of(options: PacerEvalOptions):
+    """(setting, scene index, its generator, the Setting) for every scene of the evaluation, seeded per scene
+    so that `eval pacer` and `eval system` see the same scenes."""
+    for kind in options.settings:
+        for s in range(options.scenes):
+            rng = np.random.default_rng((options.seed, SETTINGS.index(kind), s))
+            yield kind, s, rng, make_setting(kind, options.agents, options.seconds, rng, options.radius)
+
+
+def averaged(rows: dict[tuple, list[dict]]) -> list[dict]:
+    """One row per (setting, plans, motion): every measure's mean over the scenes."""
+    return [{"setting": k[0], "plans": k[1], "motion": k[2],
+             **{m: float(np.nanmean([r[m] for r in v])) for m in v[0]}} for k, v in rows.items()]
+
+
 def run(options: PacerEvalOptions, progress=print) -> list[dict]:
     mocap = mocap_joint_speeds()
     judge = StyleScore(options.style)
     rows: dict[tuple, list[dict]] = {}
-    for kind in options.settings:
-        for s in range(options.scenes):
-            rng = np.random.default_rng((options.seed, SETTINGS.index(kind), s))
-            setting = make_setting(kind, options.agents, options.seconds, rng, options.radius)
-            shapes = random_shapes(rng, options.agents)
-            for plan_kind in options.plans:
-                start = time.perf_counter()
-                pos, head = plans_for(plan_kind, setting, rng, options)
-                planned = time.perf_counter() - start
-                out = follow_plans(pos, head, 0.1, shapes, setting.heightfield, setting.obstacles, fps=30,
-                                   seed=s, policy_path=options.policy)
-                rows.setdefault((kind, plan_kind, "physics"), []).append({
-                    **physics_measures(out["extras"], out, mocap, judge),
-                    "follow": following_error(out["root_positions"], 30.0, pos), "plan_s": planned,
-                    "physics_s": float(out["timings"]["physics"])})
-                if plan_kind == "orca":
-                    kin = animate(pos, head, 0.1, shapes, height_at=setting.heightfield.height_at
-                                  if setting.heightfield else None, fps=30, seed=s)
-                    skating_k, joint_k = style_measures(kin, kin["foot_contacts"][..., :4], mocap)
-                    rows.setdefault((kind, "orca", "kinematic"), []).append({
-                        "follow": following_error(kin["root_positions"], 30.0, pos), "skating": skating_k,
-                        "joint_speed": joint_k, "discrim": judge.reward(kin)})
-                progress(f"{kind} scene {s + 1}/{options.scenes}, {plan_kind}: fail "
-                         f"{rows[(kind, plan_kind, 'physics')][-1]['fail']:.2f}")
-    return [{"setting": k[0], "plans": k[1], "motion": k[2],
-             **{m: float(np.nanmean([r[m] for r in v])) for m in v[0]}} for k, v in rows.items()]
+    for kind, s, rng, setting in scenes_of(options):
+        shapes = random_shapes(rng, options.agents)
+        for plan_kind in options.plans:
+            start = time.perf_counter()
+            pos, head = plans_for(plan_kind, setting, rng, options)
+            planned = time.perf_counter() - start
+            out = follow_plans(pos, head, 0.1, shapes, setting.heightfield, setting.obstacles, fps=30,
+                               seed=s, policy_path=options.policy)
+            rows.setdefault((kind, plan_kind, "physics"), []).append({
+                **physics_measures(out["extras"], out, mocap, judge),
+                "follow": following_error(out["root_positions"], 30.0, pos), "plan_s": planned,
+                "physics_s": float(out["timings"]["physics"])})
+            if plan_kind == "orca":
+                kin = animate(pos, head, 0.1, shapes, height_at=setting.heightfield.height_at
+                              if setting.heightfield else None, fps=30, seed=s)
+                skating_k, joint_k = style_measures(kin, kin["foot_contacts"][..., :4], mocap)
+                rows.setdefault((kind, "orca", "kinematic"), []).append({
+                    "follow": following_error(kin["root_positions"], 30.0, pos), "skating": skating_k,
+                    "joint_speed": joint_k, "discrim": judge.reward(kin)})
+            progress(f"{kind} scene {s + 1}/{options.scenes}, {plan_kind}: fail "
+                     f"{rows[(kind, plan_kind, 'physics')][-1]['fail']:.2f}")
+    return averaged(rows)
 
 
 def judge_line(options: PacerEvalOptions) -> str:

@@ -14,8 +14,8 @@ import numpy as np
 from ..result import CrowdResult
 from ..scene import CrowdScene
 from ..pace.style import StyleScore
-from .pacer import (SETTINGS, PacerEvalOptions, Setting, judge_line, make_setting, mocap_joint_speeds,
-                    physics_measures, plans_for)
+from .pacer import (PacerEvalOptions, Setting, averaged, judge_line, mocap_joint_speeds, physics_measures,
+                    plans_for, scenes_of)
 
 SYSTEM_ROWS = ("procedural", "orca", "trace_none", "trace", "trace_value")
 GUIDANCE = {"terrain": "waypoints", "obstacles": "obstacle_avoidance", "crowd": "agent_avoidance"}
@@ -62,35 +62,31 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
     mocap = mocap_joint_speeds()
     judge = StyleScore(options.style)
     rows: dict[tuple, list[dict]] = {}
-    for kind in options.settings:
-        for s in range(options.scenes):
-            rng = np.random.default_rng((options.seed, SETTINGS.index(kind), s))
-            setting = make_setting(kind, options.agents, options.seconds, rng, options.radius)
-            goals = np.array([a.waypoints[-1].position for a in setting.scene.agents])
-            for row in options.plans:
-                scene = _system_scene(setting, kind, row, np.random.default_rng((options.seed, s)))
-                start = time.perf_counter()
-                if row == "procedural":
-                    pos, head = plans_for("procedural", setting, np.random.default_rng((options.seed, s, 1)), options)
-                    result = pipeline.animate(scene, CrowdResult(scene.agent_ids, 0.1, pos, head), "physics",
-                                              policy=options.policy)
-                else:
-                    planner_options = {}
-                    if row == "trace_none":
-                        planner_options["guidance_mode"] = "none"
-                    if row == "trace_value":
-                        planner_options["value_fn"] = ValueGuidance(options.value or DEFAULT_VALUE,
-                                                                     setting.heightfield)
-                    result = pipeline.run_pipeline(scene, "orca" if row == "orca" else "trace", "physics",
-                                                   planner_options=planner_options or None, policy=options.policy)
-                rows.setdefault((kind, row, "physics"), []).append({
-                    **physics_measures(result.extras, result.motion, mocap, judge),
-                    "follow": float(np.mean(result.extras["physics_reference_error"])),
-                    "waypoint": float(np.linalg.norm(result.plan_positions[:, -1] - goals, axis=1).mean()),
-                    "seconds": time.perf_counter() - start})
-                progress(f"{kind} scene {s + 1}/{options.scenes}, {row}: fail {rows[(kind, row, 'physics')][-1]['fail']:.2f}")
-    return [{"setting": k[0], "plans": k[1], "motion": k[2],
-             **{m: float(np.nanmean([r[m] for r in v])) for m in v[0]}} for k, v in rows.items()]
+    for kind, s, _, setting in scenes_of(options):
+        goals = np.array([a.waypoints[-1].position for a in setting.scene.agents])
+        for row in options.plans:
+            scene = _system_scene(setting, kind, row, np.random.default_rng((options.seed, s)))
+            start = time.perf_counter()
+            if row == "procedural":
+                pos, head = plans_for("procedural", setting, np.random.default_rng((options.seed, s, 1)), options)
+                result = pipeline.animate(scene, CrowdResult(scene.agent_ids, 0.1, pos, head), "physics",
+                                          policy=options.policy)
+            else:
+                planner_options = {}
+                if row == "trace_none":
+                    planner_options["guidance_mode"] = "none"
+                if row == "trace_value":
+                    planner_options["value_fn"] = ValueGuidance(options.value or DEFAULT_VALUE,
+                                                                 setting.heightfield)
+                result = pipeline.run_pipeline(scene, "orca" if row == "orca" else "trace", "physics",
+                                               planner_options=planner_options or None, policy=options.policy)
+            rows.setdefault((kind, row, "physics"), []).append({
+                **physics_measures(result.extras, result.motion, mocap, judge),
+                "follow": float(np.mean(result.extras["physics_reference_error"])),
+                "waypoint": float(np.linalg.norm(result.plan_positions[:, -1] - goals, axis=1).mean()),
+                "seconds": time.perf_counter() - start})
+            progress(f"{kind} scene {s + 1}/{options.scenes}, {row}: fail {rows[(kind, row, 'physics')][-1]['fail']:.2f}")
+    return averaged(rows)
 
 
 def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> str:
