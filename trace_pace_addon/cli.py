@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Optional
 
+from .clearance import PHYSICS_CLEARANCE
 from .progress import Cancelled, Progress, TerminalProgress, terminal_progress  # noqa: F401 (TerminalProgress: its old import path)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -84,6 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--motion", choices=("kinematic", "physics"), default="kinematic",
                    help="kinematic: motion matching; physics: simulated humanoids in MuJoCo (PACER)")
     p.add_argument("--policy", default=None, help="physics tracker weights (default assets/pace/tracker.pt)")
+    p.add_argument("--clearance", type=float, default=PHYSICS_CLEARANCE,
+                   help=f"physics: plan as if every agent's disc were at least this wide (m, default "
+                        f"{PHYSICS_CLEARANCE:g}: simulated bodies swing their arms; 0 = the scene's radii)")
     p.add_argument("--usd", help="also write the crowd as UsdSkel (.usd, .usda or .usdc)")
     p.add_argument("--instanced", action="store_true", help="USD: one prototype per body shape, instanced agents")
 
@@ -136,7 +140,8 @@ def _cmd_plan(args, motion: Optional[str]) -> int:
         print(f"planned again: {', '.join(only)}; the other agents kept from {args.from_result}")
     else:
         result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args),
-                              policy=getattr(args, "policy", None))
+                              policy=getattr(args, "policy", None),
+                              clearance=getattr(args, "clearance", PHYSICS_CLEARANCE))
     out = Path(args.out)
     with atomic_output(out, "--out") as staged:  # --out last: a failed USD leaves both earlier files as they were
         result.save(staged, atomic=False)

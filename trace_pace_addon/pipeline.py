@@ -13,6 +13,7 @@ from typing import Optional
 
 import numpy as np
 
+from .clearance import PHYSICS_CLEARANCE, WithClearance
 from .progress import Progress, ensure
 from .result import MOTION_KEYS, OPTIONAL_MOTION_KEYS, CrowdResult
 from .scene import CrowdScene
@@ -68,19 +69,19 @@ def plan(scene: CrowdScene, planner: str = "orca", progress: Optional[Progress] 
 
 def animate(scene: CrowdScene, result: Optional[CrowdResult] = None, motion: str = "kinematic",
             progress: Optional[Progress] = None, policy: Optional[str] = None, planner: str = "trace",
-            planner_options: Optional[dict] = None) -> CrowdResult:
+            planner_options: Optional[dict] = None, clearance: float = PHYSICS_CLEARANCE) -> CrowdResult:
     """Full-body motion: kinematic (motion matching) or physics (PACER-style humanoids in MuJoCo; `policy` =
     tracker weights, default assets/pace/tracker.pt).
 
     With a `result`, its plans are given motion as they are (open loop). Without one, the scene is planned
     with `planner`; physics then runs the closed loop: plan 5.2 s, simulate 2 s, replan from the simulated
-    states, until the scene's duration.
+    states, until the scene's duration, planning with discs of at least `clearance` (see run_pipeline).
     """
     progress = ensure(progress)
     if motion not in MOTIONS:
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
     if result is None:
-        return run_pipeline(scene, planner, motion, progress, planner_options, policy)
+        return run_pipeline(scene, planner, motion, progress, planner_options, policy, clearance)
     if motion == "none":
         return result
     from .motion.body import BodyShape
@@ -106,13 +107,16 @@ def animate(scene: CrowdScene, result: Optional[CrowdResult] = None, motion: str
 
 def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str] = None,
                  progress: Optional[Progress] = None, planner_options: Optional[dict] = None,
-                 policy: Optional[str] = None) -> CrowdResult:
+                 policy: Optional[str] = None, clearance: float = PHYSICS_CLEARANCE) -> CrowdResult:
     """Plan every agent of `scene`, then (optionally) give each plan full-body motion; physics runs the
-    closed loop (the planner replans every 2 s from the simulated bodies)."""
+    closed loop (the planner replans every 2 s from the simulated bodies), planning with every agent's
+    disc widened to `clearance` (clearance.py; 0 = the scene's own radii)."""
     progress = ensure(progress)
     motion = motion or "none"
     if motion not in MOTIONS:
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
+    if not 0.0 <= clearance <= 1.0:  # before any work
+        raise PipelineError(f"clearance: {clearance:g} m is outside 0-1 m (0 = plan with the scene's own agent radii)")
     options = dict(planner_options or {})
     if options.pop("value_guidance", False):
         if motion != "physics" or planner != "trace":
@@ -131,8 +135,8 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
         from .pace.follow import PhysicsFollower
 
         follower = PhysicsFollower(scene, policy_path=policy)
-        result = run(scene, make_planner(planner, planner_options, replanning=True), follower, REPLAN_EVERY,
-                     progress=progress)
+        loop_planner = WithClearance(make_planner(planner, planner_options, replanning=True), scene, clearance)
+        result = run(scene, loop_planner, follower, REPLAN_EVERY, progress=progress)
         result.extras.update(follower.extras())
         result.validate()
         progress.report(1.0, "done")

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Optional
 
+from ..clearance import PHYSICS_CLEARANCE
 from ..progress import terminal_progress
 from .report import write_report
 
@@ -123,14 +124,16 @@ def eval_physics(argv: Optional[list[str]] = None, system: bool = False) -> int:
     p.add_argument("--plans", default=",".join(closed_loop.SYSTEM_ROWS if system else pacer.PLANS))
     p.add_argument("--policy", default=None, help="tracker weights (default assets/pace/tracker.pt)")
     p.add_argument("--style", default=None, help="style judge (default assets/pace/style.pt)")
-    p.add_argument("--radius", type=float, default=0.3, help="agents' disc radius, the planners' clearance (m)")
+    p.add_argument("--radius", type=float, default=0.3, help="agents' disc radius in the scenes (m)")
+    p.add_argument("--clearance", type=float, default=PHYSICS_CLEARANCE,
+                   help=f"the planners see discs at least this wide (m, default {PHYSICS_CLEARANCE:g}; 0 = --radius)")
     p.add_argument("--out", default=None, help="write the table here (e.g. docs/results/pacer.md)")
     p.add_argument("--value", default=None, help="task value for the trace_value row (default assets/pace/value.pt)")
     args = p.parse_args(argv)
     kind = closed_loop.SystemEvalOptions if system else pacer.PacerEvalOptions
     options = kind(agents=args.agents, seconds=args.seconds, scenes=args.scenes, seed=args.seed,
                    settings=tuple(s for s in args.settings.split(",") if s),
-                   plans=tuple(s for s in args.plans.split(",") if s), policy=args.policy, style=args.style, radius=args.radius,
+                   plans=tuple(s for s in args.plans.split(",") if s), policy=args.policy, style=args.style, radius=args.radius, clearance=args.clearance,
                    **({"value": Path(args.value) if args.value else None} if system else {}))
     try:
         options.check()

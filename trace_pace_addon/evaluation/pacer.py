@@ -32,6 +32,7 @@ from ..pace.reference import random_paths, random_shapes
 from ..pace.style import StyleScore
 from ..pace.terrains import training_terrain
 from ..pace.world import Obstacle3D
+from ..clearance import PHYSICS_CLEARANCE, widened
 from ..scene import CrowdScene
 from ..terrain import Heightfield
 
@@ -55,7 +56,8 @@ class PacerEvalOptions:
     plans: tuple[str, ...] = PLANS
     policy: Optional[str] = None  # tracker weights; None = the bundled assets/pace/tracker.pt
     style: Optional[str] = None  # style judge; None = the bundled assets/pace/style.pt
-    radius: float = 0.3  # agents' disc radius in the settings' scenes (the planners' clearance)
+    radius: float = 0.3  # agents' disc radius in the settings' scenes (collisions are the bodies' own)
+    clearance: float = PHYSICS_CLEARANCE  # the planners see discs at least this wide (clearance.py)
     trace_options: dict = field(default_factory=dict)  # the TRACE planner's options for the trace rows
 
     ALLOWED_PLANS: ClassVar[tuple[str, ...]] = PLANS
@@ -68,6 +70,8 @@ class PacerEvalOptions:
                 raise ValueError(f"--{name}: unknown {', '.join(sorted(bad))} (choose from {', '.join(allowed)})")
         if not 0.05 <= self.radius <= 0.6:
             raise ValueError(f"--radius: {self.radius:g} m is outside 0.05-0.6 m (starts lie 1.2 m apart)")
+        if not 0.0 <= self.clearance <= 0.6:
+            raise ValueError(f"--clearance: {self.clearance:g} m is outside 0-0.6 m (starts lie 1.2 m apart)")
 
 
 @dataclass
@@ -124,7 +128,8 @@ def plans_for(kind: str, setting: Setting, rng, options: PacerEvalOptions):
         pos, head = zip(*(random_paths(rng, 1, scene.duration, max_speed=2.0, start=a.position) for a in scene.agents))
         return np.concatenate(pos), np.concatenate(head)
     from .. import pipeline
-    result = pipeline.plan(scene, kind, planner_options=options.trace_options if kind == "trace" else None)
+    result = pipeline.plan(widened(scene, options.clearance), kind,
+                           planner_options=options.trace_options if kind == "trace" else None)
     return result.plan_positions, result.plan_headings
 
 
@@ -230,7 +235,8 @@ def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
         "# PACER evaluation (the paper's Table 3 settings)", "",
         f"Command: `{command}`", "",
         f"{options.scenes} scene(s) per setting x {options.agents} characters with random bodies, "
-        f"{options.seconds:g} s each, seed {options.seed}, agent discs {options.radius:g} m. Fail = fell, or pelvis 0.5 m off its reference, or touched "
+        f"{options.seconds:g} s each, seed {options.seed}, agent discs {options.radius:g} m, planned as "
+        f"discs of {max(options.radius, options.clearance):g} m (clearance.py). Fail = fell, or pelvis 0.5 m off its reference, or touched "
         "an obstacle or another agent with more than 50 N (the paper's definition, PACER's contact threshold); its "
         "parts are given, and 'grazed' counts agents that touched at all. Following error: mean pelvis "
         "distance from the plan (m). Skating: horizontal speed of a planted foot (cm per 30 Hz frame). Joint speed: "

@@ -79,7 +79,8 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
                     planner_options["value_fn"] = ValueGuidance(options.value or DEFAULT_VALUE,
                                                                  setting.heightfield)
                 result = pipeline.run_pipeline(scene, "orca" if row == "orca" else "trace", "physics",
-                                               planner_options=planner_options or None, policy=options.policy)
+                                               planner_options=planner_options or None, policy=options.policy,
+                                               clearance=options.clearance)
             rows.setdefault((kind, row, "physics"), []).append({
                 **physics_measures(result.extras, result.motion, mocap, judge),
                 "follow": float(np.mean(result.extras["physics_reference_error"])),
@@ -94,7 +95,7 @@ def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> 
         "# The full system: TRACE plans, PACER-style physics follows, TRACE replans (the paper's Tables 3 and 4)", "",
         f"Command: `{command}`", "",
         f"{options.scenes} scene(s) per setting x {options.agents} characters, {options.seconds:g} s, seed {options.seed}, "
-        f"agent discs {options.radius:g} m. "
+        f"agent discs {options.radius:g} m, planned as discs of {max(options.radius, options.clearance):g} m (clearance.py). "
         "Planner rows run the closed loop (plan 5.2 s, simulate 2 s, replan from the simulated bodies); "
         "procedural paths (PACER's training distribution, blind to obstacles and agents) are followed open loop. "
         "trace_none: unguided TRACE; trace: waypoint guidance plus the setting's guidance (terrain: waypoints only; "

@@ -1,0 +1,55 @@
+"""The clearance planners keep between simulated bodies.
+
+A scene's agents are discs (`Body.radius`, 0.3 m by default), and planners keep those discs apart. The
+physics humanoids are wider than that once they walk: with their arm swing, capsule bodies touched with
+more than 50 N wherever plans passed 0.6-0.8 m apart (10th / 50th / 90th percentile of the pelvis distance
+at a hit 0.58 / 0.63 / 0.82 m, docs/results/pacer.md). So for physics the planners see every disc widened
+to `PHYSICS_CLEARANCE` (`with_clearance`); the scene itself, its collision counts included, is unchanged.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import replace
+from typing import Optional
+
+import numpy as np
+
+from .crowd_state import CrowdState, Plan
+from .progress import Progress
+from .scene import CrowdScene
+
+# ORCA plans followed by the physics tracker (eval pacer, 30 agents): fail in terrain / obstacles / crowd
+# 0.47 / 0.60 / 0.97 with 0.3 m discs, 0.27 / 0.13 / 0.23 with 0.45 m; 0.5 m empties the crowd's fails
+# but leaves 1 m between centres, more than dense authored scenes give.
+PHYSICS_CLEARANCE = 0.45
+
+
+def widened(scene: CrowdScene, clearance: float) -> CrowdScene:
+    """`scene` with every agent's disc at least `clearance`, but never more than its start's distance to
+    the nearest obstacle (a start the scene allows stays a start the planners can leave)."""
+    radii = scene.radii()
+    room = np.full(len(radii), np.inf)
+    if scene.obstacles:
+        import shapely
+        from shapely.ops import unary_union
+        blocked = unary_union([shapely.Polygon(o.polygon) for o in scene.obstacles])
+        room = shapely.distance(blocked, shapely.points(scene.positions()))
+    wide = np.maximum(radii, np.minimum(clearance, room))
+    agents = [replace(a, body=replace(a.body, radius=float(r))) for a, r in zip(scene.agents, wide)]
+    return replace(scene, agents=agents)
+
+
+class WithClearance:
+    """A planner that plans as if every disc were `clearance` wide (see `widened`); the state it is
+    given, and so the executed history and the waypoints reached, are the loop's own."""
+
+    def __init__(self, planner, scene: CrowdScene, clearance: float):
+        self.planner = planner
+        self.name = planner.name
+        self.scene = widened(scene, clearance)
+
+    def plan(self, state: CrowdState, progress: Optional[Progress] = None) -> Plan:
+        view = copy.copy(state)  # shallow: the planner reads the state; only its scene differs
+        view.scene = self.scene
+        return self.planner.plan(view, progress)
+
