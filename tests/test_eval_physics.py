@@ -21,3 +21,35 @@ def test_eval_settings_take_the_planners_clearance():
     assert np.allclose(setting.scene.radii(), 0.45)
     with np.testing.assert_raises(ValueError):
         pacer.PacerEvalOptions(radius=0.8).check()
+
+
+def test_the_style_column_judges_each_body_only_before_it_fell():
+    class Judge:  # records what the style judge is asked to score
+        def reward(self, motion, frames=None):
+            self.frames = list(frames)
+            return 1.0
+
+    extras = {"physics_fell": np.array([True, False, True]),
+              "physics_event_agent": np.array([0, 1, 2, 2], np.int32),
+              "physics_event_kind": np.array([0, 3, 0, 0], np.int8),  # fell, hit_agent, fell, fell again
+              "physics_event_time": np.array([0.5, 0.2, 1.5, 1.0], np.float32)}
+    motion = {"joint_quaternions": np.zeros((3, 60, 24, 4), np.float32), "fps": 30}
+    judge = Judge()
+    out = pacer.upright_style(extras, motion, judge)
+    assert judge.frames == [15, 60, 30]  # the first fall counts; a contact does not shorten the motion
+    assert out["upright"] == (15 + 60 + 30) / 180
+
+
+def test_the_judge_scores_the_kept_frames_as_their_own_motion():
+    from trace_pace_addon.pace import style
+    from trace_pace_addon.pace.style import StyleScore
+    from trace_pace_addon.motion.database import load_database
+    rng = np.random.default_rng(0)
+    q = np.stack([load_database().quats[:40], load_database().quats[:40]]).astype(np.float64)
+    noise = rng.normal(size=(20, 24, 4))
+    q[1, 20:] = noise / np.linalg.norm(noise, axis=-1, keepdims=True)  # agent 1 "falls" into noise at frame 20
+    judge = StyleScore()
+    assert judge.reward({"joint_quaternions": q}, [40, 40]) == judge.reward({"joint_quaternions": q})
+    cut = judge.reward({"joint_quaternions": q}, [40, 20])
+    expected = style.score(judge.disc, style.motion_windows([q[0], q[1, :20]], stride=2))["reward"]
+    assert cut == expected > judge.reward({"joint_quaternions": q})  # the noise scored no longer

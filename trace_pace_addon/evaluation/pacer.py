@@ -163,6 +163,17 @@ def following_error(root: np.ndarray, fps: float, plan: np.ndarray, plan_dt: flo
     return float(np.linalg.norm(root[:, idx, :2] - plan, axis=-1).mean())
 
 
+def upright_style(extras: dict, motion: dict, judge: StyleScore) -> dict:
+    """The judge's reward over every agent's motion before its first fall (`discrim`), and the share of
+    agent-frames that leaves (`upright`)."""
+    frames = motion["joint_quaternions"].shape[1]
+    until = np.full(len(extras["physics_fell"]), frames)
+    falls = extras["physics_event_kind"] == EVENT_KINDS.index("fell")
+    for agent, t in zip(extras["physics_event_agent"][falls], extras["physics_event_time"][falls]):
+        until[agent] = min(until[agent], int(t * float(motion["fps"])))
+    return {"discrim": judge.reward(motion, until), "upright": float(until.sum() / (frames * len(until)))}
+
+
 def physics_measures(extras: dict, motion: dict, mocap: np.ndarray, judge: StyleScore) -> dict:
     """Fail rate and its parts, style measures and assist of one rollout, from its `physics_*` extras."""
     touched = np.zeros(len(extras["physics_fell"]), bool)
@@ -170,9 +181,9 @@ def physics_measures(extras: dict, motion: dict, mocap: np.ndarray, judge: Style
     touched[extras["physics_event_agent"][contact]] = True
     fell, lost = extras["physics_fell"], extras["physics_lost"]
     skating, joint = style_measures(motion, motion["foot_contacts"], mocap)
-    return {"fail": float(np.mean(fell | lost | touched)), "fell": float(np.mean(fell)), "lost": float(np.mean(lost)),
+    return {**upright_style(extras, motion, judge),"fail": float(np.mean(fell | lost | touched)), "fell": float(np.mean(fell)), "lost": float(np.mean(lost)),
             "touched": float(np.mean(touched)), "grazed": float(np.mean(extras["physics_contact_force_max"] > 0)),
-            "skating": skating, "joint_speed": joint, "discrim": judge.reward(motion),
+            "skating": skating, "joint_speed": joint,
             "assist_mean": float(np.mean(extras["physics_assist_force_mean"])),
             "assist_max": float(np.max(extras["physics_assist_force_max"]))}
 
@@ -241,7 +252,7 @@ def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
         "parts are given, and 'grazed' counts agents that touched at all. Following error: mean pelvis "
         "distance from the plan (m). Skating: horizontal speed of a planted foot (cm per 30 Hz frame). Joint speed: "
         "mean over joints of |mean angular speed - the mocap clips'| (rad/s). Assist: root-assist force (N); the "
-        "target is zero. Discrim: mean AMP reward -2 log(1 - D) of our style judge (pace/style.py), trained on "
+        "target is zero. Discrim: mean AMP reward -2 log(1 - D), over each body's motion before its first fall, of our style judge (pace/style.py), trained on "
         "mocap against the bundled tracker's walking: higher is more mocap-like; its scale is not the paper's "
         f"discriminator's. {judge_line(options)}", "",
         "| setting | plans | motion | fail (paper) | fell | lost | touched > 50 N | grazed | follow err (paper) | "

@@ -104,7 +104,7 @@ def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> 
         "agent with more than 50 N (PACER's contact threshold); 'grazed' counts any touch. Following error: mean pelvis distance from the kinematic reference of the plan being followed (m). "
         "Waypoint error: final position to the last waypoint (m). Paper numbers in brackets; the paper's TRACE row "
         "of Table 3 and the 'no' row of Table 4 differ for obstacles and crowd (0.063 / 0.220, 0.013 / 0.063 fail); "
-        "Table 3's is shown for trace, Table 4's 'yes' for trace_value. Discrim: mean AMP reward of our style "
+        "Table 3's is shown for trace, Table 4's 'yes' for trace_value. Discrim: mean AMP reward, over each body's motion before its first fall, of our style "
         f"judge (pace/style.py; its scale is not the paper's discriminator's). {judge_line(options)}", "",
         "| setting | plans | fail (paper) | fell | lost | touched > 50 N | grazed | follow err (paper) | "
         "waypoint err (paper) | skating | joint speed | assist mean / max N | discrim (paper) |",

@@ -133,8 +133,13 @@ class StyleScore:
         self.disc.eval()
         self.info = json.loads(data.get("info", "{}"))
 
-    def reward(self, motion: dict) -> float:
-        x = motion_windows(np.asarray(motion["joint_quaternions"], np.float64), stride=2)
+    def reward(self, motion: dict, frames=None) -> float:
+        """Mean reward over the motion's windows; `frames` (N,) keeps only each agent's first frames (its
+        motion before it fell: the judge never saw lying bodies and may score them high)."""
+        quats = np.asarray(motion["joint_quaternions"], np.float64)
+        if frames is not None:
+            quats = [q[:int(n)] for q, n in zip(quats, frames)]
+        x = motion_windows(quats, stride=2)
         return score(self.disc, x)["reward"] if len(x) else float("nan")
 
 
