@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from trace_pace_addon import scene as scene_mod
-from trace_pace_addon.result import CrowdResult, ResultError, atomic_output
+from trace_pace_addon.result import STALE_PART_SECONDS, CrowdResult, ResultError, atomic_output
 from trace_pace_addon.scene import CrowdScene, SceneError
 
 
@@ -691,6 +691,17 @@ def test_kill_9_during_a_write_keeps_the_earlier_file(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert target.read_bytes() == b"earlier"
+    # the killed writer's temporary file is removed by the next write of that file once it is stale
+    left = list(tmp_path.glob(".r.npz.*.part.npz"))
+    assert len(left) == 1
+    fresh = tmp_path / ".r.npz.fresh.part.npz"  # another writer's, still young: kept
+    fresh.write_bytes(b"x")
+    old = time.time() - 2 * STALE_PART_SECONDS
+    os.utime(left[0], (old, old))
+    with atomic_output(target) as tmp:
+        tmp.write_bytes(b"new")
+    assert target.read_bytes() == b"new"
+    assert not left[0].exists() and fresh.exists()
 
 
 def test_worker_write_usd_is_atomic(tmp_path, monkeypatch):

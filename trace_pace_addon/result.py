@@ -27,8 +27,10 @@ Version-1 files load (without the other optional parts).
 """
 from __future__ import annotations
 
+import glob
 import os
 import tempfile
+import time
 import unicodedata
 import zipfile
 from contextlib import contextmanager
@@ -74,9 +76,11 @@ def atomic_output(path: str | Path, what: str = "output") -> Iterator[Path]:
     if path.is_dir():
         raise OutputError(f"{what} {str(path)!r}: is a folder, not a file")
     folder = path.parent if str(path.parent) else Path(".")
+    prefix, suffix = f".{path.name[:64]}.", ".part" + path.suffix
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:64]}.", suffix=".part" + path.suffix, dir=folder)
+        _remove_stale_parts(folder, prefix, suffix)
+        fd, tmp = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=folder)
     except OSError as e:
         raise OutputError(f"{what} {str(path)!r}: cannot write in {str(folder)!r} "
                           f"({e.strerror or type(e).__name__})") from None
@@ -96,6 +100,20 @@ def atomic_output(path: str | Path, what: str = "output") -> Iterator[Path]:
     except BaseException:
         _unlink_quietly(tmp)
         raise
+
+
+STALE_PART_SECONDS = 3600.0  # no write takes this long: an older temporary file is a killed writer's
+
+
+def _remove_stale_parts(folder: Path, prefix: str, suffix: str) -> None:
+    """Remove this output's temporary files left by a writer that was killed (kill -9 runs no cleanup)."""
+    now = time.time()
+    for leftover in folder.glob(glob.escape(prefix) + "*" + glob.escape(suffix)):
+        try:
+            if now - leftover.stat().st_mtime > STALE_PART_SECONDS:
+                leftover.unlink()
+        except OSError:
+            pass  # gone already, or not ours to remove: the write goes on
 
 
 def _write_npz(path: Path, arrays: dict) -> None:
