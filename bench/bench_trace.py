@@ -2,10 +2,12 @@
 
 Prints wall time and peak memory (RSS) per setting, each in a fresh subprocess so peaks do not mix:
 the bundled model with the faithful 100-step sampler and the fast strided ones (the solvers of
-`trace.sampler`), the whole 20 s scene (9 plans, replanning every 2 s), and the faithful architecture
-(ResNet-18 map branch, base-32 U-Net; random weights, timing only). The load average is printed at the
-start and after each setting: times measured while the machine is busy are upper bounds; the process's CPU
-time beside them depends less on the load (on idle cores the wall time is at least CPU time / threads).
+`trace.sampler`), the whole 20 s scene (9 plans, replanning every 2 s, each replan warm-started from the
+previous plan in half the steps by default; also from noise, planner option `warm_steps`), and the faithful
+architecture (ResNet-18 map branch, base-32 U-Net; random weights, timing only). The load average is
+printed at the start and after each setting: times measured while the machine is busy are upper bounds;
+the process's CPU time beside them depends less on the load (on idle cores the wall time is at least CPU
+time / threads).
 
     python bench/bench_trace.py [--threads 2] [--steps-fast 10] [--repeat 2] [--all] [--only "NAME;NAME"]
 """
@@ -20,7 +22,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-SAMPLER_FIELDS = ("solver", "eta", "guidance_scale")  # trace.sampler.SamplerOptions fields a setting may set
+SAMPLER_FIELDS = ("solver", "eta", "guidance_scale", "warm_steps")  # TRACE planner options a setting may set
 
 
 def bench_scene(duration: float = 5.2):
@@ -49,8 +51,6 @@ def run_one(setting: dict) -> dict:
 
     import numpy as np
 
-    from dataclasses import replace
-
     import torch
     from trace_pace_addon.loop import run
     from trace_pace_addon.pipeline import make_planner
@@ -70,13 +70,11 @@ def run_one(setting: dict) -> dict:
         weights = tmp / "trace.pt"
     scene = bench_scene(setting.get("duration", 5.2))
     options = {"samples": 20, "steps": setting["steps"], "guidance_mode": setting.get("mode", "clean"),
-               "through_denoiser": setting.get("through_denoiser", True), "selection": setting.get("selection", "joint")}
-    sampler = {k: setting[k] for k in SAMPLER_FIELDS if k in setting}
+               "through_denoiser": setting.get("through_denoiser", True), "selection": setting.get("selection", "joint"),
+               **{k: setting[k] for k in SAMPLER_FIELDS if k in setting}}
 
     def plan_once(scene, **extra):
-        planner = make_planner("trace", {**options, "weights": weights, **extra})
-        planner.options = replace(planner.options, **sampler)  # sampler fields the planner options do not name
-        return run(scene, planner, PlanFollower())
+        return run(scene, make_planner("trace", {**options, "weights": weights, **extra}), PlanFollower())
 
     plan_once(bench_scene(), steps=2)  # warm-up (model load, allocator)
     times, cpu = [], []
@@ -113,7 +111,11 @@ def main(argv=None) -> int:
                 {"name": "whole 20 s scene, fast", "steps": args.steps_fast, "duration": 20.0, "repeat": 1},
                 {"name": "whole 20 s scene, 1 thread", "steps": args.steps_fast, "duration": 20.0, "repeat": 1,
                  "threads": 1},
-                {"name": "whole 20 s scene, fastest", "steps": 5, "duration": 20.0, "repeat": 1}]
+                {"name": "whole 20 s scene, fastest", "steps": 5, "duration": 20.0, "repeat": 1},
+                {"name": "whole 20 s scene, replans from noise", "steps": args.steps_fast, "duration": 20.0,
+                 "repeat": 1, "warm_steps": 0},
+                {"name": "whole 20 s scene, warm start 4", "steps": args.steps_fast, "duration": 20.0, "repeat": 1,
+                 "warm_steps": 4}]
     if not args.skip_faithful_architecture:
         settings.append({"name": "faithful architecture, fast", "steps": args.steps_fast, "faithful_architecture": True,
                          "repeat": 1})

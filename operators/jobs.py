@@ -119,6 +119,11 @@ class _EngineJob:
                 planner += ["--weights", trace_weights(context), "--samples", settings.samples,
                             "--steps", settings.steps, "--cfg-weight", settings.cfg_weight,
                             "--guidance-mode", settings.guidance_mode, "--selection", settings.selection]
+                if settings.solver != 'auto':  # auto: the engine picks eta and the guidance step for the steps
+                    planner += ["--solver", settings.solver, "--eta", settings.eta,
+                                "--guidance-scale", settings.guidance_scale]
+                if settings.warm_steps >= 0:  # -1: the engine's default (half the steps)
+                    planner += ["--warm-steps", settings.warm_steps]
             self.signature = plan_signature(data, self.folder, planner)
             self.digests = agent_digests(data, self.folder, planner)
             args = ["--scene", self.folder / "scene.json", "--out", self.folder / "result.npz"] + planner

@@ -88,6 +88,18 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
     samples: IntProperty(name="Samples", description="TRACE samples per agent", default=20, min=1, max=200)
     steps: IntProperty(name="Denoising Steps", description="100 = as trained; fewer (strided) is faster",
                        default=10, min=1, max=100)
+    solver: EnumProperty(name="Solver", description="The denoising update between steps", items=(
+        ('auto', "Auto", "DDPM at 100 steps; below, DDIM with eta 0.5 and half the guidance step (measured best)"),
+        ('ddpm', "DDPM", "The reference's ancestral sampler"),
+        ('ddim', "DDIM", "DDIM with stochasticity eta (1 = DDPM, 0 = deterministic)"),
+        ('dpm2m', "DPM-Solver++(2M)", "Second order; eta > 0 adds its SDE noise")), default='auto')
+    eta: FloatProperty(name="Eta", description="The solver's stochasticity (0 = deterministic)",
+                       default=0.5, min=0.0, max=1.0)
+    guidance_scale: FloatProperty(name="Guidance Scale", description="Clean guidance: the gradient step per "
+                                  "denoising step (1 = the reference's)", default=0.5, min=0.0, soft_max=2.0)
+    warm_steps: IntProperty(name="Warm-Start Steps", description="Replans start from the previous plan and run "
+                            "only this many of the denoising steps: -1 = half of them (the engine's default), "
+                            "0 = every plan from noise in all of them", default=-1, min=-1, max=100)
     guidance_mode: EnumProperty(name="Guidance", items=(
         ('clean', "Clean", "Guide the denoised prediction (the paper's default)"),
         ('noisy', "Noisy", "Guide the noisy posterior mean (ablation)"),

@@ -159,6 +159,12 @@ class CROWD_PT_settings(_CrowdPanel, bpy.types.Panel):
         box.active = s.planner == 'trace'
         box.prop(s, "samples")
         box.prop(s, "steps")
+        box.prop(s, "solver")
+        sub = box.column()
+        sub.active = s.solver != 'auto'  # auto picks eta and the guidance step itself
+        sub.prop(s, "eta")
+        sub.prop(s, "guidance_scale")
+        box.prop(s, "warm_steps")
         box.prop(s, "guidance_mode")
         box.prop(s, "selection")
         box.prop(s, "cfg_weight")

@@ -20,7 +20,8 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 def planner_options(args) -> dict:
     """The TRACE options given on a command line (see add_trace_options), as the TracePlanner's options dict."""
     options = {}
-    for key in ("samples", "guidance_weight_cfg", "steps", "guidance_mode", "selection", "weights"):
+    for key in ("samples", "guidance_weight_cfg", "steps", "guidance_mode", "selection", "weights", "solver", "eta",
+                "guidance_scale", "warm_steps"):
         value = getattr(args, key, None)
         if value is not None:
             options[key] = value
@@ -49,6 +50,19 @@ def _add_files_arg(p: argparse.ArgumentParser) -> None:
                    help="let the scene use files outside its own folder (terrain meshes, heightfields)")
 
 
+def _number(ok, wanted: str):
+    """An argparse type: a float for which ok(value); argparse names the flag in the error."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"must be {wanted}, got {text}")
+        return value
+    return parse
+
+
 def add_trace_options(p: argparse.ArgumentParser) -> None:
     """TRACE sampling options, shared by `plan`/`animate` and the worker process."""
     trace = p.add_argument_group("TRACE options (with --planner trace)")
@@ -56,6 +70,18 @@ def add_trace_options(p: argparse.ArgumentParser) -> None:
     trace.add_argument("--cfg-weight", dest="guidance_weight_cfg", type=float,
                        help="classifier-free weight w (0 = conditional only)")
     trace.add_argument("--steps", type=int, help="denoising steps (100 = faithful; fewer = strided, faster)")
+    trace.add_argument("--solver", choices=("auto", "ddpm", "ddim", "dpm2m"),
+                       help="the denoising update: auto (default) = DDPM at 100 steps, DDIM with eta 0.5 below; "
+                            "ddpm = the reference's ancestral sampler; ddim; dpm2m = DPM-Solver++(2M)")
+    trace.add_argument("--eta", type=_number(lambda v: 0.0 <= v <= 1.0, "in [0, 1]"),
+                       help="the solver's stochasticity in [0, 1] (0 = deterministic; ddim 1 = ddpm; default: "
+                            "0.5 with --solver auto below 100 steps, else 1)")
+    trace.add_argument("--guidance-scale", type=_number(lambda v: 0.0 <= v < float("inf"), "a finite number >= 0"),
+                       help="clean guidance: the gradient step per denoising step (1 = the reference's; "
+                            "default 0.5 below 100 steps, 1 at 100)")
+    trace.add_argument("--warm-steps", type=int,
+                       help="replans (every 2 s) start from the previous plan's samples, noised, and run only the "
+                            "last N denoising steps (default: half the steps below 100; 0: every plan from noise)")
     trace.add_argument("--guidance-mode", choices=("clean", "noisy", "filter", "none"))
     trace.add_argument("--guidance-grad", choices=("denoiser", "x0"),
                        help="clean guidance gradient through the denoiser (faithful) or on x0 only (faster)")

@@ -52,7 +52,7 @@ from . import guidance as G
 from .config import TraceConfig
 from .diffusion import Normaliser, Schedule
 from .model import TraceModel
-from .sampler import Context, SamplerOptions, sample
+from .sampler import Context, SamplerOptions, WarmStart, sample
 from .weights import weights_for
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "trace"
@@ -78,7 +78,8 @@ SEPARATE_STEPS = 20  # plan steps (the part the loop executes before replanning)
 DEPTH_GAIN = 0.01  # metres of summed overlap depth a jam's easing step must remove
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
-            "selection": "joint"}
+            "selection": "joint", "solver": "auto", "eta": None, "guidance_scale": None,  # None: the solver's default
+            "warm_steps": "auto"}
 OPTION_KEYS = set(DEFAULTS) | {"weights", "value_fn"}
 
 
@@ -515,9 +516,12 @@ def sampler_options(options: dict) -> SamplerOptions:
     if unknown:
         raise ValueError(f"TRACE planner: unknown option(s) {', '.join(sorted(unknown))}")
     o = {**DEFAULTS, **{k: v for k, v in options.items() if v is not None}}
-    return SamplerOptions(samples=int(o["samples"]), steps=int(o["steps"]), w=float(o["guidance_weight_cfg"]),
-                          mode=str(o["guidance_mode"]), through_denoiser=bool(o["through_denoiser"]),
-                          selection=str(o["selection"]))
+    sampler = SamplerOptions(samples=int(o["samples"]), steps=int(o["steps"]), w=float(o["guidance_weight_cfg"]),
+                             mode=str(o["guidance_mode"]), through_denoiser=bool(o["through_denoiser"]),
+                             selection=str(o["selection"]), solver=o["solver"], eta=o["eta"],
+                             guidance_scale=o["guidance_scale"], warm_steps=o["warm_steps"])
+    sampler.check()  # bad values are refused before any planning, in one line naming the field
+    return sampler
 
 
 @dataclass
@@ -532,6 +536,7 @@ class _RunMemory:
     spots: np.ndarray  # (N, 2)
     cluster: np.ndarray  # (N,) the shared spot each agent stands at (-1: its own)
     plans: int = 0
+    previous: Optional[WarmStart] = None  # the last plan's samples (a replan's warm start)
 
     @classmethod
     def start(cls, scene: CrowdScene) -> "_RunMemory":
@@ -582,7 +587,7 @@ class TracePlanner:
         if self.locked is not None:
             objectives, finalise = self.locked.pin_trace(state, horizon, objectives, finalise)
         result = sample(self.model, self.schedule, ctx, objectives, self.options, seed=scene.seed * 1000 + memory.plans,
-                        progress=progress, finalise=finalise)
+                        progress=progress, finalise=finalise, previous=memory.previous, now=state.time)
         if guided and scene.guidance.agent_avoidance and self.locked is None:
             off = result.losses.get("obstacle_avoidance")
             allowed = None if off is None else off <= off[np.arange(len(off)), result.chosen][:, None]
@@ -595,7 +600,8 @@ class TracePlanner:
             speeds = np.where(stops.held[rows, result.chosen][:, None] <= np.arange(horizon), 0.0, speeds)
         extras = {"trace_chosen_sample": result.chosen, **{f"trace_loss_{k}": v for k, v in result.losses.items()}}
         return Plan(positions=pos, headings=head, dt=dt, speeds=speeds, extras=extras,
-                    planner_state=dataclasses.replace(memory, plans=memory.plans + 1))
+                    planner_state=dataclasses.replace(memory, plans=memory.plans + 1,
+                                                      previous=WarmStart(state.time, result.headings, result.speeds)))
 
 
 def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radii: np.ndarray,

@@ -6,17 +6,21 @@ the denoiser with respect to the noisy actions, applied to x0 before the posteri
 at the posterior mean), "filter" (no gradients, only the choice of sample), "none" (sample 0).
 Solvers (diffusion.Stepper): at the training schedule's K steps the reference's DDPM; below it, by default,
 DDIM with eta 0.5 and half the guidance step (FEW_STEPS; measured in docs/results/trace_sampler.md).
+A replan starts from the previous plan's samples instead of noise, in half the steps (WarmStart, "auto").
 """
 from __future__ import annotations
 
+import math
+import numbers
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
-from typing import Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
 import torch
 
+from ..pipeline import PipelineError
 from ..progress import Progress, ensure
 from .dataset import NO_MAP_FILL
 from .diffusion import SOLVERS, Schedule, Stepper, classifier_free
@@ -34,6 +38,11 @@ CHUNKS = 4  # fixed blocks of the batch for the network passes: up to 4 threads,
 SCENE_WIDE = ("agent_avoidance", "social_groups")  # losses that couple agents: one sample index per scene
 
 
+class OptionError(PipelineError, ValueError):
+    """A sampler option with a bad value; the message names the field. The user's mistake, so the command
+    line and the worker report it in one line (PipelineError), and a ValueError as before."""
+
+
 @dataclass
 class SamplerOptions:
     samples: int = 20
@@ -43,6 +52,12 @@ class SamplerOptions:
     # clean guidance: differentiate J through the denoiser w.r.t. the noisy actions (the reference), or
     # w.r.t. the predicted clean actions only (CPU-friendly: no backward pass through the network)
     through_denoiser: bool = True
+    # replans with the previous plan given (`sample(previous=...)`): run only the last warm_steps of the
+    # denoising steps, each sample from its own previous path noised to that step's level (SDEdit), the
+    # first plan from noise as before; "auto" = half the steps below the training schedule's K (measured
+    # at 10 steps: as good closed loop, 40 % less time, docs/results/trace_bench.md), off at K, the planner's
+    # default; 0 / None: off
+    warm_steps: Union[int, str, None] = None
     # with coupled losses: "scene" = one sample index for every agent (the reference); "joint" = start
     # there, then let each agent take its own sample while the scene's total loss falls (joint_selection)
     selection: str = "scene"
@@ -68,21 +83,31 @@ class SamplerOptions:
         solver = fast["solver"] if self.solver == "auto" else self.solver
         eta = self.eta if self.eta is not None else (fast["eta"] if self.solver == "auto" else 1.0)
         scale = fast["guidance_scale"] if self.guidance_scale is None else self.guidance_scale
-        return replace(self, solver=solver, eta=eta, guidance_scale=scale)
+        warm = (max(1, steps // 2) if steps < train_steps else None) if self.warm_steps == "auto" else self.warm_steps
+        return replace(self, solver=solver, eta=eta, guidance_scale=scale, warm_steps=warm or None)
 
     def check(self) -> None:
         if self.solver not in SOLVERS + ("auto",):
-            raise ValueError(f"solver: expected one of {', '.join(SOLVERS)}, got {self.solver!r}")
+            raise OptionError(f"solver: expected one of {', '.join(SOLVERS + ('auto',))}, got {self.solver!r}")
+        for name in ("eta", "guidance_scale"):
+            value = getattr(self, name)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Real)):
+                raise OptionError(f"{name}: expected a number, got {value!r}")
         if self.eta is not None and not 0.0 <= self.eta <= 1.0:
-            raise ValueError(f"eta: must be in [0, 1], got {self.eta}")
+            raise OptionError(f"eta: must be in [0, 1], got {self.eta}")
+        if self.guidance_scale is not None and not 0.0 <= self.guidance_scale < float("inf"):
+            raise OptionError(f"guidance_scale: must be a finite number >= 0, got {self.guidance_scale}")
         if self.noisy_scale not in NOISY_SCALES:
-            raise ValueError(f"noisy_scale: expected one of {', '.join(NOISY_SCALES)}, got {self.noisy_scale!r}")
+            raise OptionError(f"noisy_scale: expected one of {', '.join(NOISY_SCALES)}, got {self.noisy_scale!r}")
         if self.mode not in MODES:
-            raise ValueError(f"guidance mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
+            raise OptionError(f"guidance mode: expected one of {', '.join(MODES)}, got {self.mode!r}")
         if self.selection not in SELECTIONS:
-            raise ValueError(f"sample selection: expected one of {', '.join(SELECTIONS)}, got {self.selection!r}")
+            raise OptionError(f"sample selection: expected one of {', '.join(SELECTIONS)}, got {self.selection!r}")
         if self.samples < 1:
-            raise ValueError(f"samples: must be at least 1, got {self.samples}")
+            raise OptionError(f"samples: must be at least 1, got {self.samples}")
+        if self.warm_steps not in (None, "auto") and (isinstance(self.warm_steps, bool)
+                                                      or not isinstance(self.warm_steps, int) or self.warm_steps < 0):
+            raise OptionError(f"warm_steps: must be 'auto' or a whole number >= 0 (0: off), got {self.warm_steps!r}")
 
 
 @dataclass
@@ -93,6 +118,27 @@ class Context:
     raster: torch.Tensor  # (N, 2, 224, 224)
     speed0: torch.Tensor  # (N,)
     world_from_agent: torch.Tensor  # (N, 3) x, y, heading
+
+
+@dataclass
+class WarmStart:
+    """The previous plan's samples, which a replan may start from (SamplerOptions.warm_steps): every sample
+    from its own previous path, so the replan keeps the previous plan's spread of alternatives (starting all
+    from the chosen path lost it: the two-way corridor's jams stayed jammed, docs/results/trace_bench.md)."""
+    time: float  # when it was planned (s)
+    headings: np.ndarray  # (N, S, T) world
+    speeds: np.ndarray  # (N, S, T)
+
+    def actions(self, now: float, dt: float, horizon: int) -> torch.Tensor:
+        """Metric actions (N, S, horizon, 2) that go on from `now` as these paths did: their accelerations
+        and yaw rates from the step they have reached (action j moves state j-1 to state j), then straight
+        on at their last speed. Actions are frame-free, so they hold from wherever the agent now is."""
+        shift = int(round((now - self.time) / dt))
+        rates = np.stack([np.diff(self.speeds, axis=-1), np.diff(np.unwrap(self.headings, axis=-1), axis=-1)], -1) / dt
+        rest = rates[..., max(shift - 1, 0):, :][..., :horizon, :]
+        out = np.zeros(rates.shape[:-2] + (horizon, 2), dtype=np.float32)
+        out[..., :rest.shape[-2], :] = rest
+        return torch.from_numpy(out)
 
 
 @dataclass
@@ -127,9 +173,11 @@ def _unconditional(model: TraceModel, ctx: Context):
 
 def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequence[Objective],
            options: SamplerOptions, seed: int = 0, progress: Optional[Progress] = None,
-           finalise: Optional[Callable[[Plans], Plans]] = None, workers: Optional[int] = None) -> SampleResult:
+           finalise: Optional[Callable[[Plans], Plans]] = None, workers: Optional[int] = None,
+           previous: Optional[WarmStart] = None, now: float = 0.0) -> SampleResult:
     """`finalise` edits the denoised plans before they are scored and chosen (the planner's stops at
-    final waypoints), so the choice sees the motion that will be executed.
+    final waypoints), so the choice sees the motion that will be executed. With `options.warm_steps`, a
+    replan at time `now` starts from the `previous` plan (WarmStart), in fewer denoising steps.
 
     The same seed gives the same result on any number of threads: every torch op runs on one thread, and
     the network's passes are split into CHUNKS fixed blocks of the batch that `workers` threads (default:
@@ -141,7 +189,8 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
     torch.set_num_threads(1)
     try:
         with ThreadPoolExecutor(max(1, min(workers, CHUNKS))) as pool:
-            return _sample(model, schedule, ctx, objectives, options, seed, ensure(progress), finalise, pool)
+            return _sample(model, schedule, ctx, objectives, options, seed, ensure(progress), finalise, pool,
+                           previous, now)
     finally:
         torch.set_num_threads(before)
 
@@ -154,7 +203,7 @@ def default_workers() -> int:
     return max(1, min(torch.get_num_threads(), cores, CHUNKS))
 
 
-def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise, pool) -> SampleResult:
+def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise, pool, previous, now) -> SampleResult:
     options.check()
     options = options.resolved(len(schedule.timesteps), schedule.train_steps)
     model.eval()
@@ -197,6 +246,12 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
     x = torch.randn(n * s, horizon, 2, generator=gen)
     stepper = Stepper(schedule, options.solver, options.eta)
     total = len(schedule.timesteps)
+    if previous is not None and options.warm_steps is not None and options.warm_steps < total \
+            and previous.speeds.shape[:2] == (n, s):
+        total = options.warm_steps  # x at the kept steps' noise level: q(x_t | previous plan's actions)
+        start = model.normaliser.norm_actions(previous.actions(now, dt, horizon)).reshape(n * s, horizon, 2)
+        ac = float(schedule.alphas_cumprod[total - 1])
+        x = math.sqrt(ac) * start + math.sqrt(1 - ac) * x
     for k, i in enumerate(reversed(range(total))):
         clean = guide and options.mode == "clean" and i > 0
         through = clean and options.through_denoiser
