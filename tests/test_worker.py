@@ -176,3 +176,7 @@ def test_physics_motion_with_bodies_and_summary_and_missing_policy(tmp_path):
                           tmp_path / "nope.pt", cwd=tmp_path)
     assert code == 1 and str(tmp_path / "nope.pt") in lines[-1]["error"], lines
     assert not (tmp_path / "q.npz").exists()
+    code, lines = _worker("--scene", scene, "--out", "q.npz", "--motion", "physics", "--clearance", "2",
+                          cwd=tmp_path)
+    assert code == 1 and lines[-1]["error"].startswith("clearance: 2 m is outside"), lines
+    assert not (tmp_path / "q.npz").exists()

@@ -1,7 +1,7 @@
 """The engine as a worker process for the Blender add-on (or any client that speaks JSON lines).
 
     python -m trace_pace_addon.worker --scene SCENE.json --out RESULT.npz --planner orca|trace
-        --motion none|kinematic|physics [--policy FILE] [--bodies] [--usd OUT.usdc [--instanced]]
+        --motion none|kinematic|physics [--policy FILE] [--clearance M] [--bodies] [--usd OUT.usdc [--instanced]]
         [--plan-from PLAN.npz [--only ID,ID]] [--samples N --seed S ...]
     python -m trace_pace_addon.worker --from-result IN.npz [--out RESULT.npz] [--bodies]
         [--usd OUT.usdc [--fps F] [--frame-start S]]
@@ -38,6 +38,7 @@ from typing import Optional
 import numpy as np
 
 from .cli import add_trace_options, planner_options
+from .clearance import PHYSICS_CLEARANCE
 from .progress import Cancelled, Clock, Progress
 
 EXIT_OK, EXIT_FAILED, EXIT_CANCELLED = 0, 1, 2
@@ -61,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner", choices=("orca", "trace"), default="orca")
     p.add_argument("--motion", choices=("none", "kinematic", "physics"), default="none")
     p.add_argument("--policy", help="physics tracker weights (default assets/pace/tracker.pt)")
+    p.add_argument("--clearance", type=float, default=PHYSICS_CLEARANCE,
+                   help="physics: plan every agent's disc at least this wide (m; 0 = the scene's radii)")
     p.add_argument("--bodies", action="store_true", help="add rest skeletons and skinned bodies for baking")
     p.add_argument("--usd", help="also write the crowd as UsdSkel (.usd, .usda or .usdc)")
     p.add_argument("--instanced", action="store_true")
@@ -175,7 +178,7 @@ def run(args, progress: Progress) -> Path:
         else:
             from .pipeline import run_pipeline
             result = run_pipeline(scene, args.planner, args.motion, progress.sub(0.0, share),
-                                  planner_options(args) or None, policy=args.policy)
+                                  planner_options(args) or None, policy=args.policy, clearance=args.clearance)
     else:
         result = CrowdResult.load(args.from_result)
     if args.out is None and not (args.from_result and args.usd):
