@@ -2,8 +2,8 @@
 
 Prints wall time and peak memory (RSS) per setting, each in a fresh subprocess so peaks do not mix:
 the bundled model with the faithful 100-step sampler and the fast strided ones (the solvers of
-`trace.sampler`), the whole 20 s scene (9 plans, replanning every 2 s, each replan warm-started from the
-previous plan in half the steps by default; also from noise, planner option `warm_steps`), and the faithful
+`trace.sampler`), the whole 20 s scene (9 plans, replanning every 2 s; also with each replan warm-started
+from the previous plan in fewer steps, planner option `warm_steps`), and the faithful
 architecture (ResNet-18 map branch, base-32 U-Net; random weights, timing only). The load average is
 printed at the start and after each setting: times measured while the machine is busy are upper bounds;
 the process's CPU time beside them depends less on the load (on idle cores the wall time is at least CPU
@@ -112,8 +112,8 @@ def main(argv=None) -> int:
                 {"name": "whole 20 s scene, 1 thread", "steps": args.steps_fast, "duration": 20.0, "repeat": 1,
                  "threads": 1},
                 {"name": "whole 20 s scene, fastest", "steps": 5, "duration": 20.0, "repeat": 1},
-                {"name": "whole 20 s scene, replans from noise", "steps": args.steps_fast, "duration": 20.0,
-                 "repeat": 1, "warm_steps": 0},
+                {"name": "whole 20 s scene, warm start 5", "steps": args.steps_fast, "duration": 20.0, "repeat": 1,
+                 "warm_steps": 5},
                 {"name": "whole 20 s scene, warm start 4", "steps": args.steps_fast, "duration": 20.0, "repeat": 1,
                  "warm_steps": 4}]
     if not args.skip_faithful_architecture:

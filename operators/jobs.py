@@ -122,7 +122,7 @@ class _EngineJob:
                 if settings.solver != 'auto':  # auto: the engine picks eta and the guidance step for the steps
                     planner += ["--solver", settings.solver, "--eta", settings.eta,
                                 "--guidance-scale", settings.guidance_scale]
-                if settings.warm_steps >= 0:  # -1: the engine's default (half the steps)
+                if settings.warm_steps:  # 0: off, the engine's default
                     planner += ["--warm-steps", settings.warm_steps]
             self.signature = plan_signature(data, self.folder, planner)
             self.digests = agent_digests(data, self.folder, planner)

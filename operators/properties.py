@@ -98,8 +98,8 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
     guidance_scale: FloatProperty(name="Guidance Scale", description="Clean guidance: the gradient step per "
                                   "denoising step (1 = the reference's)", default=0.5, min=0.0, soft_max=2.0)
     warm_steps: IntProperty(name="Warm-Start Steps", description="Replans start from the previous plan and run "
-                            "only this many of the denoising steps: -1 = half of them (the engine's default), "
-                            "0 = every plan from noise in all of them", default=-1, min=-1, max=100)
+                            "only this many of the denoising steps (faster); 0 = every plan from noise",
+                            default=0, min=0, max=100)
     guidance_mode: EnumProperty(name="Guidance", items=(
         ('clean', "Clean", "Guide the denoised prediction (the paper's default)"),
         ('noisy', "Noisy", "Guide the noisy posterior mean (ablation)"),

@@ -26,7 +26,7 @@ def job_args():
     return seen[-1]
 
 args = job_args()
-assert settings.solver == 'auto' and settings.warm_steps == -1, (settings.solver, settings.warm_steps)
+assert settings.solver == 'auto' and settings.warm_steps == 0, (settings.solver, settings.warm_steps)
 assert not {"--solver", "--eta", "--guidance-scale", "--warm-steps"} & set(args), args  # the engine's defaults
 settings.solver, settings.eta, settings.guidance_scale, settings.warm_steps = 'ddim', 0.25, 0.75, 5
 args = job_args()

@@ -137,13 +137,14 @@ def test_warm_start_actions_continue_the_previous_plan_from_where_it_has_got_to(
     assert (out[..., 32:, :] == 0).all()
 
 
-def test_warm_start_option_is_checked_and_auto_is_half_the_steps_below_k():
+def test_warm_start_option_is_checked_off_by_default_and_auto_is_half_the_steps_below_k():
     for bad in (-2, 1.5, "3", "half", True):
         with pytest.raises(PipelineError, match=r"warm_steps: must be 'auto' or a whole number >= 0 \(0: off\)"):
             sampler_options({"warm_steps": bad})
     assert sampler_options({"warm_steps": 4}).warm_steps == 4
-    assert sampler_options({}).warm_steps == "auto"  # the planner's default
-    assert [sampler_options({"steps": k}).resolved(k, 100).warm_steps for k in (1, 5, 10, 20, 100)] == [1, 2, 5, 10, None]
+    assert sampler_options({}).resolved(10, 100).warm_steps is None  # the planner's default: off
+    auto = [sampler_options({"steps": k, "warm_steps": "auto"}).resolved(k, 100).warm_steps for k in (1, 5, 10, 20, 100)]
+    assert auto == [1, 2, 5, 10, None]
     assert sampler_options({"warm_steps": 0}).resolved(10, 100).warm_steps is None  # 0: off
     assert S.SamplerOptions().resolved(10, 100).warm_steps is None  # the sampler's own default: off
 
@@ -165,7 +166,7 @@ def test_replans_start_from_the_previous_plan_in_warm_steps(monkeypatch):
 
     monkeypatch.setattr(S.Stepper, "step", step)
     options = {"samples": 3, "steps": 6}
-    cold = plan(six_seconds(), "trace", planner_options={**options, "warm_steps": 0}).plan_positions
+    cold = plan(six_seconds(), "trace", planner_options=options).plan_positions  # the default: from noise
     assert calls == [5, 4, 3, 2, 1, 0] * 2
     calls.clear()
     warm = plan(six_seconds(), "trace", planner_options={**options, "warm_steps": 2}).plan_positions
@@ -173,8 +174,8 @@ def test_replans_start_from_the_previous_plan_in_warm_steps(monkeypatch):
     np.testing.assert_array_equal(warm[:, :21], cold[:, :21])  # the first plan's executed 2 s are the same
     assert not np.allclose(warm, cold)
     calls.clear()
-    plan(six_seconds(), "trace", planner_options=options)
-    assert calls == [5, 4, 3, 2, 1, 0, 2, 1, 0]  # the default: half the steps
+    plan(six_seconds(), "trace", planner_options={**options, "warm_steps": "auto"})
+    assert calls == [5, 4, 3, 2, 1, 0, 2, 1, 0]  # auto: half the steps
     calls.clear()
     same = plan(six_seconds(), "trace", planner_options={**options, "warm_steps": 6}).plan_positions
     np.testing.assert_array_equal(same, cold)  # as many steps as the chain: no warm start
@@ -186,7 +187,7 @@ def test_warm_started_replans_are_the_same_on_one_and_two_threads():
     try:
         for n in (1, 2):
             torch.set_num_threads(n)
-            results.append(plan(six_seconds(), "trace", planner_options={"samples": 8, "steps": 5}))
+            results.append(plan(six_seconds(), "trace", planner_options={"samples": 8, "steps": 5, "warm_steps": 3}))
     finally:
         torch.set_num_threads(threads)
     np.testing.assert_array_equal(results[0].plan_positions, results[1].plan_positions)

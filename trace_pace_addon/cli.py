@@ -81,7 +81,7 @@ def add_trace_options(p: argparse.ArgumentParser) -> None:
                             "default 0.5 below 100 steps, 1 at 100)")
     trace.add_argument("--warm-steps", type=int,
                        help="replans (every 2 s) start from the previous plan's samples, noised, and run only the "
-                            "last N denoising steps (default: half the steps below 100; 0: every plan from noise)")
+                            "last N denoising steps: faster (default: every plan from noise in all the steps)")
     trace.add_argument("--guidance-mode", choices=("clean", "noisy", "filter", "none"))
     trace.add_argument("--guidance-grad", choices=("denoiser", "x0"),
                        help="clean guidance gradient through the denoiser (faithful) or on x0 only (faster)")

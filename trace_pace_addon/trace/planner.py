@@ -79,7 +79,7 @@ DEPTH_GAIN = 0.01  # metres of summed overlap depth a jam's easing step must rem
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
             "selection": "joint", "solver": "auto", "eta": None, "guidance_scale": None,  # None: the solver's default
-            "warm_steps": "auto"}
+            "warm_steps": None}
 OPTION_KEYS = set(DEFAULTS) | {"weights", "value_fn"}
 
 

@@ -6,7 +6,7 @@ the denoiser with respect to the noisy actions, applied to x0 before the posteri
 at the posterior mean), "filter" (no gradients, only the choice of sample), "none" (sample 0).
 Solvers (diffusion.Stepper): at the training schedule's K steps the reference's DDPM; below it, by default,
 DDIM with eta 0.5 and half the guidance step (FEW_STEPS; measured in docs/results/trace_sampler.md).
-A replan starts from the previous plan's samples instead of noise, in half the steps (WarmStart, "auto").
+A replan may start from the previous plan's samples instead of noise, in fewer steps (WarmStart; off by default).
 """
 from __future__ import annotations
 
@@ -54,9 +54,9 @@ class SamplerOptions:
     through_denoiser: bool = True
     # replans with the previous plan given (`sample(previous=...)`): run only the last warm_steps of the
     # denoising steps, each sample from its own previous path noised to that step's level (SDEdit), the
-    # first plan from noise as before; "auto" = half the steps below the training schedule's K (measured
-    # at 10 steps: as good closed loop, 40 % less time, docs/results/trace_bench.md), off at K, the planner's
-    # default; 0 / None: off
+    # first plan from noise as before; "auto" = half the steps below the training schedule's K, off at K;
+    # 0 / None: off (the default: replans inherit the previous accelerations, and speeds crept up,
+    # docs/results/trace_bench.md)
     warm_steps: Union[int, str, None] = None
     # with coupled losses: "scene" = one sample index for every agent (the reference); "joint" = start
     # there, then let each agent take its own sample while the scene's total loss falls (joint_selection)
