@@ -146,7 +146,7 @@ class _EngineJob:
                 if not MOTION_DATABASE.is_file():  # physics follows a kinematic reference too
                     raise WorkerError(f"Motion database missing: {MOTION_DATABASE} (needed by {settings.motion} motion)")
                 if settings.motion == 'physics':
-                    args += ["--policy", physics_policy(context)]
+                    args += ["--policy", physics_policy(context), "--clearance", round(settings.physics_clearance, 3)]
                 args += ["--motion", settings.motion, "--bodies"]
             prefs = preferences.get(context)
             if prefs is not None and prefs.allow_outside_files:  # the artist's explicit choice (issue 14)

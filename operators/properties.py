@@ -83,6 +83,10 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
                              description="Ground mesh whose heights feed the maps and the motion")
     planner: EnumProperty(name="Planner", items=PLANNERS, default='orca')
     motion: EnumProperty(name="Motion", items=MOTIONS, default='kinematic')
+    physics_clearance: FloatProperty(name="Physics Clearance", description="Physics motion: plan as if every "
+                                     "agent were at least this wide a disc, since simulated bodies swing their "
+                                     "arms and legs (0 = the agents' own radii)", default=0.45, min=0.0, max=1.0,
+                                     unit='LENGTH')
     duration: FloatProperty(name="Duration", default=10.0, min=0.1, max=600.0, unit='TIME')
     seed: IntProperty(name="Seed", default=0, min=0)
     samples: IntProperty(name="Samples", description="TRACE samples per agent", default=20, min=1, max=200)

@@ -144,6 +144,9 @@ class CROWD_PT_settings(_CrowdPanel, bpy.types.Panel):
         col.prop(s, "duration")
         col.prop(s, "seed")
         col.prop(s, "social_distance")
+        sub = col.row()
+        sub.active = s.motion == 'physics'
+        sub.prop(s, "physics_clearance")
         row = col.row(align=True)
         row.prop(s, "use_target_speed", text="")
         sub = row.row()

@@ -1,0 +1,35 @@
+"""The panel's Physics Clearance reaches the engine worker's command line for physics motion only, with bpy."""
+from blender_session import run_bpy
+
+
+def test_physics_clearance_reaches_the_worker_for_physics_motion(tmp_path):
+    run_bpy('''
+from bl_ext.user_default.trace_pace.operators import jobs, worker_client
+from bl_ext.user_default.trace_pace.trace_pace_addon import worker
+settings = bpy.context.scene.trace_pace
+bpy.data.objects.remove(bpy.data.objects["Cube"])
+prefs = bpy.context.preferences.addons["bl_ext.user_default.trace_pace"].preferences
+prefs.python_path = sys.executable
+agent(-3.0, 0.0, goal=(3.0, 0.0))
+seen = []
+
+class Capture:  # stands in for the worker process: records its arguments
+    def __init__(self, python, args, folder):
+        seen.append([str(a) for a in args])
+
+worker_client.WorkerJob = Capture
+
+def job_args():
+    jobs._EngineJob(bpy.context, True).discard()
+    return seen[-1]
+
+settings.motion = 'kinematic'
+assert "--clearance" not in job_args(), seen[-1]
+settings.motion = 'physics'
+args = job_args()
+assert abs(settings.physics_clearance - 0.45) < 1e-6, settings.physics_clearance
+assert worker.build_parser().parse_args(args).clearance == 0.45, args
+settings.physics_clearance = 0.0
+assert worker.build_parser().parse_args(job_args()).clearance == 0.0, seen[-1]
+print("OK")
+''', tmp_path)
