@@ -11,7 +11,9 @@ and the scene, so ORCA and TRACE are scored the same way:
 - obstacle clearance: the smallest gap between an agent's disc and an obstacle polygon (negative = inside);
 - group spread: per group the largest pairwise distance at each frame, its SPREAD_PERCENTILE over frames;
 - time to arrive: the first frame within the final waypoint's radius;
-- top speed: the fastest step of any agent (a check that no planner edit makes agents jump).
+- top speed: the fastest step of any agent (a check that no planner edit makes agents jump);
+- end distance: the mean distance of each agent's last position to its final waypoint (the demo's old
+  measure, docs/results/trace_scenes.md).
 numpy only (`result_summary.polygon_distance` for obstacles).
 """
 from __future__ import annotations
@@ -47,6 +49,7 @@ class SceneScores:
     arrive_mean: float  # seconds, over the agents that arrived
     arrive_max: float
     top_speed: float  # m/s
+    end_mean: float = float("nan")  # metres from the last position to the final waypoint, mean over agents
     wall: float = float("nan")  # seconds to plan
 
     @property
@@ -128,6 +131,13 @@ def group_spread(scene: CrowdScene, positions: np.ndarray) -> float:
     return max(spreads) if spreads else float("nan")
 
 
+def end_distance(scene: CrowdScene, positions: np.ndarray) -> float:
+    """Mean over agents with waypoints of the distance from the last position to the final waypoint."""
+    ends = [np.linalg.norm(positions[i, -1] - np.asarray(a.waypoints[-1].position))
+            for i, a in enumerate(scene.agents) if a.waypoints]
+    return float(np.mean(ends)) if ends else float("nan")
+
+
 def score(scene: CrowdScene, positions: np.ndarray, dt: float, wall: Optional[float] = None) -> SceneScores:
     w = waypoint_scores(scene, positions, dt)
     clearance, hits = obstacle_clearance(scene, positions)
@@ -137,4 +147,5 @@ def score(scene: CrowdScene, positions: np.ndarray, dt: float, wall: Optional[fl
                        arrive_mean=float(arrivals.mean()) if len(arrivals) else float("nan"),
                        arrive_max=float(arrivals.max()) if len(arrivals) else float("nan"),
                        top_speed=float(np.linalg.norm(np.diff(positions, axis=1), axis=-1).max(initial=0.0) / dt),
+                       end_mean=end_distance(scene, positions),
                        wall=float("nan") if wall is None else wall)

@@ -5,12 +5,13 @@ and the product's default planner options); scores are `bench.authored_scores` o
 Prints one markdown table and, with --out, writes it into a results file (replacing the section between
 the "<!-- table: LABEL -->" markers, so a before/after pair can live in one file).
 
-    python bench/trace_authored.py [--scenes exit_flows,doorway] [--planners trace,orca] [--threads 1]
+    python bench/trace_authored.py [--scenes exit_flows,doorway,demo] [--planners trace,orca] [--seed N] [--threads 1]
                                    [--option name=value ...] [--out docs/results/trace_authored.md --label after]
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import re
 import sys
 import time
@@ -20,16 +21,23 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from bench.authored_scores import SceneScores, score  # noqa: E402
-from trace_pace_addon.pipeline import PLANNERS, plan  # noqa: E402
+from trace_pace_addon.pipeline import PLANNERS, default_scene, plan  # noqa: E402
 from trace_pace_addon.scene import CrowdScene  # noqa: E402
 
 SCENES = REPO / "bench" / "scenes"
 HEADER = ("| scene | planner | waypoints | finals | intermediate | timed | collisions | clearance (m) | "
-          "group spread (m) | arrive mean / max (s) | top speed (m/s) | wall (s) |\n|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "group spread (m) | arrive mean / max (s) | end (m) | top speed (m/s) | wall (s) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+DEMO = "demo"  # not a file: the built-in demo scene (`pipeline.default_scene`, what `make demo` plans)
 
 
 def scene_names() -> list[str]:
     return sorted(p.stem for p in SCENES.glob("*.json"))
+
+
+def load_scene(name: str) -> CrowdScene:
+    return default_scene() if name == DEMO else CrowdScene.from_json(SCENES / f"{name}.json")
 
 
 def parse_options(pairs: list[str]) -> dict:
@@ -49,8 +57,10 @@ def parse_options(pairs: list[str]) -> dict:
     return options
 
 
-def run_scene(name: str, planner: str, options: dict) -> SceneScores:
-    scene = CrowdScene.from_json(SCENES / f"{name}.json")
+def run_scene(name: str, planner: str, options: dict, seed: int | None = None) -> SceneScores:
+    scene = load_scene(name)
+    if seed is not None:  # another draw of the same scene: one run moves a scene by a waypoint or a pair
+        scene = dataclasses.replace(scene, seed=seed)
     t0 = time.perf_counter()
     result = plan(scene, planner, planner_options=options if planner == "trace" else None)
     wall = time.perf_counter() - t0
@@ -64,7 +74,7 @@ def row(name: str, planner: str, s: SceneScores) -> str:
     arrive = "-" if s.arrive_mean != s.arrive_mean else f"{s.arrive_mean:.1f} / {s.arrive_max:.1f}"
     return (f"| {name} | {planner} | {frac(s.waypoints, s.waypoints_total)} | {frac(s.finals, s.finals_total)} | "
             f"{frac(s.intermediate, s.intermediate_total)} | {frac(s.timed, s.timed_total)} | {s.collisions} | "
-            f"{clearance} | {spread} | {arrive} | {s.top_speed:.1f} | {s.wall:.1f} |")
+            f"{clearance} | {spread} | {arrive} | {s.end_mean:.2f} | {s.top_speed:.1f} | {s.wall:.1f} |")
 
 
 def write_section(path: Path, label: str, text: str) -> None:
@@ -79,9 +89,11 @@ def write_section(path: Path, label: str, text: str) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenes", default=",".join(scene_names()), help="comma-separated scene names")
+    p.add_argument("--scenes", default=",".join(scene_names()),
+                   help=f"comma-separated scene names (bench/scenes/*.json; '{DEMO}': the built-in demo scene)")
     p.add_argument("--planners", default="orca,trace", help="comma-separated, from " + ", ".join(PLANNERS))
     p.add_argument("--option", action="append", default=[], help="TRACE planner option name=value")
+    p.add_argument("--seed", type=int, help="plan with this seed instead of each scene's own")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, help="results file to write the table into")
     p.add_argument("--label", default="latest", help="which table of --out to replace")
@@ -89,15 +101,15 @@ def main(argv=None) -> int:
     import torch
     torch.set_num_threads(args.threads)
     names = [n for n in args.scenes.split(",") if n]
-    unknown = set(names) - set(scene_names())
+    unknown = set(names) - set(scene_names()) - {DEMO}
     if unknown:
-        raise SystemExit(f"--scenes: unknown {', '.join(sorted(unknown))} (have {', '.join(scene_names())})")
+        raise SystemExit(f"--scenes: unknown {', '.join(sorted(unknown))} (have {', '.join(scene_names())}, {DEMO})")
     options = parse_options(args.option)
     lines = [HEADER]
     print(HEADER, flush=True)
     for name in names:
         for planner in args.planners.split(","):
-            lines.append(row(name, planner, run_scene(name, planner, options)))
+            lines.append(row(name, planner, run_scene(name, planner, options, args.seed)))
             print(lines[-1], flush=True)
     if args.out:
         write_section(args.out, args.label, "\n".join(lines))

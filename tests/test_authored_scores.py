@@ -62,3 +62,11 @@ def test_clearance_and_group_spread():
     hit = A.score(s, paths, 0.1)
     assert hit.obstacle_hits == 1 and hit.clearance == pytest.approx(-0.3)
     assert hit.group_spread == pytest.approx(2.6)  # the 90th percentile of 2.0 (10 frames) and 2.6 (11)
+
+
+def test_end_distance_is_the_mean_over_agents_with_waypoints_of_last_position_to_final_waypoint():
+    s = scene([{"id": "a", "position": [-2, 0], "waypoints": [{"position": [2, 0.4]}]},
+               {"id": "b", "position": [-2, 2], "waypoints": [{"position": [1, 2]}]},
+               {"id": "idle", "position": [0, 5]}])
+    paths = np.stack([walk(0.0), walk(2.0), np.tile([0.0, 5.0], (21, 1))])
+    assert A.score(s, paths, 0.1).end_mean == pytest.approx((0.4 + 1.0) / 2)

@@ -136,10 +136,16 @@ def test_chosen_plans_that_still_overlap_are_separated_where_a_free_sample_exist
     eased = stuck.copy()
     eased[1, 1] = a + [0, 0.5]
     assert P.separate(eased, losses, np.array([0, 0]), np.array([0.3, 0.3])).tolist() == [0, 1]
-    # ... unless one of them may yield: agent 1, crossing agent 0's path, waits (at half pace it still meets it)
+    # ... unless one of them may yield: agent 1, crossing agent 0's path, waits 1 s (after 0.5 s it still
+    # meets it), then walks its plan
     cross = np.stack([np.stack([a, a + [0, 0.1]]),
                       np.stack([np.stack([np.ones(20), -1.1 + 0.11 * np.arange(1, 21)], -1)] * 2)])
-    chosen = P.separate(cross, losses, np.array([0, 0]), np.array([0.3, 0.3]), start=np.array([[0.0, 0.0], [1.0, -1.1]]))
+    walk = cross[1, 0].copy()
+    speeds = np.full((2, 2, 20), 1.1)
+    chosen = P.separate(cross, losses, np.array([0, 0]), np.array([0.3, 0.3]), start=np.array([[0.0, 0.0], [1.0, -1.1]]),
+                        speeds=speeds)
     assert chosen.tolist() == [0, 0]
-    np.testing.assert_allclose(cross[1, 0], [[1.0, -1.1]] * 20)  # standing where it is
+    np.testing.assert_allclose(cross[1, 0, :10], [[1.0, -1.1]] * 10)  # standing where it is for 10 steps
+    np.testing.assert_allclose(cross[1, 0, 10:], walk[:10])  # then its plan
+    np.testing.assert_allclose(speeds[1, 0], [0.0] * 10 + [1.1] * 10)
     assert np.linalg.norm(cross[0, 0] - cross[1, 0], axis=-1).min() >= 0.6

@@ -66,16 +66,22 @@ SNAP_RADIUS = 1.5  # metres: a plan passing an intermediate or timed waypoint th
 MAX_BEND = 1.0  # m/s: the most sideways speed a bend may add (a larger miss is left to the next plans)
 BEND_FADE = 15  # steps over which a bend fades back into the sampled path after the waypoint
 SPOT_MARGIN = 0.05  # metres between the discs of agents standing around one shared final waypoint
+CONVERGING = 0.5  # cosine: agents sharing a final waypoint whose approaches differ by more than 60 degrees converge
 MAX_SPEED = 2.0  # m/s: the fastest a timed waypoint may ask an agent to walk
+HURRY = 1.3  # times its preferred speed an agent walks at most to reach the end of its route within the scene
+END_MARGIN = 1.0  # seconds before the scene's end by which a hurrying agent arrives (it settles onto its spot)
 ROUTE_STEPS = (9, 19, 29, 39, 51)  # horizon steps at which plans are held to their route's points
 ROUTE_SLACK = 0.4  # metres off a route's point that cost nothing (room to step aside)
 FORMATION = 2.0  # metres: group members whose goals lie this close to theirs' mean walk in formation
 TURN_AROUND = math.radians(100)  # an agent whose route starts further round than this from its heading turns first
 TURN_RATE = 3.0  # rad/s it turns at, standing
 STOP_DECELERATION = 2.0  # m/s^2 it stops at before turning
-YIELD_PACES = (0.5, 0.0)  # fractions of its plan's pace an agent slows to, to let another pass
+# (pace, wait) an agent yields with, to let another pass: its plan after standing `wait` steps, or at `pace`
+# times its speed, least delay first; standing (0, 0) last (in the scene's last plan it would stand to the end)
+YIELDS = ((1.0, 5), (1.0, 10), (0.5, 0), (1.0, 20), (0.0, 0))
 SEPARATE_STEPS = 20  # plan steps (the part the loop executes before replanning) kept free of overlaps
 DEPTH_GAIN = 0.01  # metres of summed overlap depth a jam's easing step must remove
+HALT_OVERLAP = 0.1  # metres two discs may overlap by in a plan before both agents stop short (the score: 0.5 m)
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
             "selection": "joint", "solver": "auto", "eta": None, "guidance_scale": None,  # None: the solver's default
@@ -243,9 +249,14 @@ def stand_spots(scene: CrowdScene, walkable: "G.WalkableMap") -> tuple[np.ndarra
     """(N, 2) where each agent stands at the end of its route, and (N,) which shared spot it is at (-1: its
     own). Its final waypoint, or, where agents' final waypoints are too close for all to stand on (closer
     than two radii plus the social distance), a spot of a hexagonal packing around their mean, two radii
-    and SPOT_MARGIN apart (within 1 m of it for up to seven agents) and clear of obstacles. Agents take spots
-    in the order they should arrive (straight-line time), each the free spot nearest the centre, ties to
-    the far side from where it comes, so early arrivals do not stand in the way of later ones."""
+    and SPOT_MARGIN apart (within 1 m of it for up to seven agents) and clear of obstacles. Agents take
+    spots in the order they should arrive (straight-line time), each the free spot nearest its own
+    waypoint, ties to the far side from where it comes, so that early arrivals do not stand in the way of
+    later ones; agents sharing one waypoint that converge on it from different sides (CONVERGING) instead
+    stand round it on the side they come from, the first to arrive on it and the last to arrive choosing
+    first, so that no one walks round standing agents to a spot beyond them. Where the waypoints differ
+    each then steps toward its own as far as the spacing and obstacles let it (`_toward_own`): two
+    waypoints 0.47 m apart (the demo's) end 0.65 m apart near their own, not one of them 0.86 m off."""
     n = len(scene.agents)
     spots = np.array([a.waypoints[-1].position if a.waypoints else a.position for a in scene.agents], float)
     radii = scene.radii()
@@ -261,19 +272,52 @@ def stand_spots(scene: CrowdScene, walkable: "G.WalkableMap") -> tuple[np.ndarra
             continue
         centre, cluster[members] = spots[members].mean(0), group
         spacing = 2 * radii[members].max() + SPOT_MARGIN
-        slots = _packing(centre, len(members), spacing, radii[members].max(), walkable)
+        own = np.array([scene.agents[i].waypoints[-1].position for i in members], float)
+        # where their waypoints differ, a ring more to choose each one's nearest from, a raster pixel further
+        # from obstacles (clearance is read per pixel); one shared waypoint: the packing's nearest slots
+        distinct = np.ptp(own, axis=0).max() > 1e-6
+        radius = radii[members].max() + (1.0 / walkable.raster.ppm if distinct else 0.0)
+        slots = _packing(centre, len(members) + (6 if distinct else 0), spacing, radius, walkable)
         came = np.array([scene.agents[i].waypoints[-2].position if len(scene.agents[i].waypoints) > 1
                          else scene.agents[i].position for i in members], float)
         eta = np.linalg.norm(came - centre, axis=1) / np.maximum([scene.agents[i].speed for i in members], 0.1)
         free = np.ones(len(slots), bool)
-        for m in np.argsort(eta, kind="stable"):
-            side = came[m] - centre
-            side = side / max(float(np.linalg.norm(side)), 1e-9)
-            cost = np.linalg.norm(slots - centre, axis=1) + 0.1 * np.linalg.norm(slots - (centre - side * spacing), axis=1)
+        order = np.argsort(eta, kind="stable")
+        side = came - centre
+        side = side / np.maximum(np.linalg.norm(side, axis=1, keepdims=True), 1e-9)
+        if distinct or (side @ side.T).min() > CONVERGING:  # each the free slot nearest its own waypoint (the
+            # centre where they share one), ties to the far side: one stream fills the spot from the far side
+            picks = [(m, np.linalg.norm(slots - own[m], axis=1) + 0.1 * np.linalg.norm(slots - (centre - side[m] * spacing), axis=1))
+                     for m in order]
+        else:  # flows converging on one waypoint from different sides: the first to arrive on it, then the last
+            # to arrive first, each on the side it comes from (filled from the far side, the exit flows' last
+            # arrival walked round standing agents to a slot beyond them and stopped 1 m short)
+            picks = [(order[0], np.linalg.norm(slots - centre, axis=1))]
+            picks += [(m, np.linalg.norm(slots - (centre + side[m] * spacing), axis=1)) for m in order[:0:-1]]
+        for m, cost in picks:
             k = int(np.argmin(np.where(free, cost, np.inf)))
             free[k] = False
             spots[members[m]] = slots[k]
+        spots[members] = _toward_own(spots[members], own, order, spacing, radius, walkable)
     return spots, cluster
+
+
+def _toward_own(spots: np.ndarray, own: np.ndarray, order: np.ndarray, spacing: float, radius: float,
+                walkable: "G.WalkableMap", sweeps: int = 3) -> np.ndarray:
+    """Spots (M, 2) at least `spacing` apart, each moved (in `order`, a few sweeps) along the line to its agent's
+    own waypoint (M, 2) by the largest step (all of it, or a half, a quarter, ...) that keeps them `spacing` apart
+    and clear of obstacles by `radius`. Agents sharing one waypoint keep their packing (the centre's agent is
+    on it, the others are blocked by it)."""
+    spots = spots.copy()
+    for _ in range(sweeps):
+        for m in order:
+            others = np.delete(spots, m, axis=0)
+            for fraction in 0.5 ** np.arange(6):
+                p = spots[m] + fraction * (own[m] - spots[m])
+                if (np.linalg.norm(others - p, axis=1) >= spacing - 1e-9).all() and walkable.clearance(p[None])[0] >= radius:
+                    spots[m] = p
+                    break
+    return spots
 
 
 def _packing(centre: np.ndarray, count: int, spacing: float, radius: float, walkable: "G.WalkableMap") -> np.ndarray:
@@ -348,6 +392,10 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
             on_time = arcs[timed - k] / left if left > dt else t.speed[i]
             t.speed[i] = min(on_time if timed == k else max(on_time, t.speed[i]), MAX_SPEED)
             t.timed[i] = True
+        elif timed is None and t.wait[i] < 0:  # the scene's end is the route's deadline: hurry (a little) to make it
+            need = arcs[-1] / max(scene.duration - time_now - END_MARGIN, dt)
+            if t.speed[i] < need <= HURRY * t.speed[i]:
+                t.speed[i] = min(need, MAX_SPEED)
         if a.waypoints[k].time is not None and t.wait[i] < 0:
             step = int(round((a.waypoints[k].time - time_now) / dt)) - 1
             t.step[i] = step if 0 <= step < horizon else -1
@@ -407,10 +455,11 @@ def _keep_right(scene: CrowdScene, t: Targets, start: np.ndarray) -> None:
 
 
 def _pace_groups(scene: CrowdScene, t: Targets, start: np.ndarray, span: float) -> list[np.ndarray]:
-    """Walking group members on untimed routes walk at their group's slowest preferred speed, less what
-    they are ahead of the group's centre (more what they are behind), along the group's mean heading to
-    its goals, so that gaps close within one horizon; the social-groups loss alone let a member that
-    detoured round an obstacle trail by metres. Returns the paced members of each group."""
+    """Walking group members on untimed routes walk at their group's slowest route speed (preferred, or
+    hurrying for the scene's end), less what they are ahead of the group's centre (more what they are
+    behind), along the group's mean heading to its goals, so that gaps close within one horizon; the
+    social-groups loss alone let a member that detoured round an obstacle trail by metres. Returns the
+    paced members of each group."""
     paced = []
     index = {a.id: i for i, a in enumerate(scene.agents)}
     for members in scene.groups:
@@ -422,7 +471,7 @@ def _pace_groups(scene: CrowdScene, t: Targets, start: np.ndarray, span: float) 
         heading = (t.goal[m] - start[m]).mean(0)
         heading = heading / max(float(np.linalg.norm(heading)), 1e-9)
         ahead = (start[m] - start[m].mean(0)) @ heading
-        slowest = min(max(scene.agents[k].speed, 0.1) for k in m)
+        slowest = min(max(t.speed[k], 0.1) for k in m)  # a hurrying member (the scene's end) hurries them all
         t.speed[m] = np.clip(slowest - ahead / span, 0.5 * slowest, 1.5 * slowest)
         paced.append(m)
     return paced
@@ -592,7 +641,8 @@ class TracePlanner:
             off = result.losses.get("obstacle_avoidance")
             allowed = None if off is None else off <= off[np.arange(len(off)), result.chosen][:, None]
             result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii(), allowed,
-                                     start=start, speeds=result.speeds)
+                                     executed_steps(scene.duration, state.time, dt, horizon), start=start,
+                                     speeds=result.speeds, headings=result.headings)
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
@@ -604,17 +654,26 @@ class TracePlanner:
                                                       previous=WarmStart(state.time, result.headings, result.speeds)))
 
 
+def executed_steps(duration: float, time: float, dt: float, horizon: int) -> int:
+    """How many steps of a plan made at `time` the loop executes: to the scene's end where the plan reaches
+    it (up to the whole horizon), else SEPARATE_STEPS (the exit flows' last collision was at step 30 of
+    the plan at 12 s of 16, when only the first 20 steps were kept free of overlaps)."""
+    left = int(round((duration - time) / dt))
+    return left if left <= horizon else SEPARATE_STEPS
+
+
 def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radii: np.ndarray,
              allowed: Optional[np.ndarray] = None, steps: int = SEPARATE_STEPS, start: Optional[np.ndarray] = None,
-             speeds: Optional[np.ndarray] = None) -> np.ndarray:
+             speeds: Optional[np.ndarray] = None, headings: Optional[np.ndarray] = None) -> np.ndarray:
     """The chosen samples (N,) changed where two chosen plans still overlap (centres closer than the two
     radii) in their first `steps`: one agent of the pair (the later, else the earlier) takes its
     lowest-loss sample (`losses` (N, S)) that overlaps no other chosen plan there, where it has one among
     the `allowed` (N, S) (the planner: no closer to obstacles than its choice); where neither has one and
     `start` (N, 2) is given, one of them yields: its chosen plan, in place in `positions` (and `speeds`),
-    walked at half speed or not at all (YIELD_PACES), where that frees it; where nothing frees any pair (a
-    jam), one agent takes what overlaps the others less (`_ease`). The joint choice minimises a
-    soft sum, in which a route or a timed waypoint can outweigh an overlap."""
+    walked after a wait, at half speed or not at all (YIELDS), where that frees it; where nothing frees any pair (a
+    jam), one agent takes what overlaps the others less (`_ease`), and pairs easing leaves deep in each
+    other stop before they meet (`_halt`, with `headings`). The joint choice minimises a soft sum, in which
+    a route or a timed waypoint can outweigh an overlap."""
     chosen = chosen.copy()
     near = positions[:, :, :steps]  # (N, S, steps, 2)
     rows = np.arange(len(chosen))
@@ -646,35 +705,75 @@ def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radi
                              for i, j in overlap for k in (j, i))
         if not fixed:
             break
+    if start is not None:
+        _halt(positions, speeds, headings, chosen, start, need, steps)
     return chosen
 
 
-def _slowed(path: np.ndarray, start: np.ndarray, pace: float) -> np.ndarray:
-    """A plan's path (T, 2) walked from `start` at `pace` times its speed."""
+def _halt(positions: np.ndarray, speeds: Optional[np.ndarray], headings: Optional[np.ndarray], chosen: np.ndarray,
+          start: np.ndarray, need: np.ndarray, steps: int) -> None:
+    """In place, the last resort after easing (which ends at a local minimum, some pairs' centres 0.2-0.4 m
+    apart): the pair whose chosen plans first come within HALT_OVERLAP of touching (centres closer than
+    the two radii less it) in their first `steps` both stop where they were the step before and stand
+    for the rest of the plan; repeated (a walker running into one standing is stopped in turn) until no
+    pair does, except pairs that start closer than touching."""
+    n = len(chosen)
+    rows = np.arange(n)
+    limit = need - HALT_OVERLAP
+    # pairs that start a plan closer than touching are left to easing: halting them too would hold two
+    # agents facing each other still for good (the dense plaza: 41 -> 36 of 44 arrived)
+    apart = np.linalg.norm(start[:, None] - start[None], axis=-1) >= need
+    np.fill_diagonal(apart, False)
+    for _ in range(2 * n):  # each pass stops an agent earlier than before: it ends
+        plans = positions[rows, chosen, :steps]
+        close = (np.linalg.norm(plans[:, None] - plans[None], axis=-1) < limit[..., None]) & apart[..., None]
+        hits = np.argwhere(close)
+        if not len(hits):
+            return
+        i, j, k = hits[np.argmin(hits[:, 2])]
+        for a in (i, j):
+            path = positions[a, chosen[a]]
+            path[k:] = path[k - 1] if k else start[a]
+            if speeds is not None:
+                speeds[a, chosen[a], k:] = 0.0
+            if headings is not None and k:
+                headings[a, chosen[a], k:] = headings[a, chosen[a], k - 1]
+
+
+def _slowed(path: np.ndarray, start: np.ndarray, pace: float, wait: int = 0) -> np.ndarray:
+    """A plan's path (T, 2) walked from `start` at `pace` times its speed after standing `wait` steps."""
     path = np.concatenate([start[None], path])
-    at = pace * np.arange(1, len(path))
+    at = np.maximum(pace * (np.arange(1, len(path)) - wait), 0)
     return np.stack([np.interp(at, np.arange(len(path)), path[:, d]) for d in range(2)], -1)
+
+
+def _take_yield(positions: np.ndarray, speeds: Optional[np.ndarray], chosen: np.ndarray, k: int, path: np.ndarray,
+                pace: float, wait: int) -> None:
+    """In place: agent k's chosen plan becomes `path` (`_slowed` by pace, wait), its speeds likewise."""
+    positions[k, chosen[k]] = path
+    if speeds is not None:
+        old = speeds[k, chosen[k]].copy()
+        t = np.arange(len(old))
+        speeds[k, chosen[k]] = np.where(t < wait, 0.0, pace * old[np.clip(np.floor(pace * (t - wait)).astype(int), 0, len(old) - 1)])
 
 
 def _yield(positions: np.ndarray, speeds: Optional[np.ndarray], chosen: np.ndarray, start: np.ndarray, k: int,
            need: np.ndarray, steps: int) -> bool:
-    """Agent k's chosen plan walked slower (YIELD_PACES, in place) where that keeps its first `steps` clear
-    of every other chosen plan; False where no pace does."""
+    """Agent k's chosen plan walked after a wait or slower (YIELDS, in place) where that keeps its first
+    `steps` clear of every other chosen plan; False where none does."""
     others = np.delete(np.arange(len(chosen)), k)
-    for pace in YIELD_PACES:
-        slow = _slowed(positions[k, chosen[k]], start[k], pace)
+    for pace, wait in YIELDS:
+        slow = _slowed(positions[k, chosen[k]], start[k], pace, wait)
         gap = np.linalg.norm(slow[None, :steps] - positions[others, chosen[others], :steps], axis=-1).min(-1)
         if (gap >= need[k, others]).all():
-            positions[k, chosen[k]] = slow
-            if speeds is not None:
-                speeds[k, chosen[k]] *= pace
+            _take_yield(positions, speeds, chosen, k, slow, pace, wait)
             return True
     return False
 
 
 def _ease(positions: np.ndarray, speeds: Optional[np.ndarray], losses: np.ndarray, chosen: np.ndarray,
           allowed: Optional[np.ndarray], start: Optional[np.ndarray], k: int, need: np.ndarray, steps: int) -> bool:
-    """Agent k's sample (among the `allowed`) or pace (YIELD_PACES, in place, where `start` is given) whose
+    """Agent k's sample (among the `allowed`) or yield (YIELDS, in place, where `start` is given) whose
     first `steps` overlap the other chosen plans least (summed depth below the two radii), taken where
     that is less than its chosen plan's; False where none is. Every step lowers the pairs' total depth,
     so `separate` ends."""
@@ -684,17 +783,15 @@ def _ease(positions: np.ndarray, speeds: Optional[np.ndarray], losses: np.ndarra
         paths[:, None, :steps] - theirs[None], axis=-1).min(-1), 0).sum(-1)
     now = depth(positions[k, chosen[k]][None])[0]
     samples = np.where(True if allowed is None else allowed[k], depth(positions[k]), np.inf)
-    slow = np.stack([_slowed(positions[k, chosen[k]], start[k], pace) for pace in YIELD_PACES]) if start is not None else None
-    paces = depth(slow) if slow is not None else np.full(len(YIELD_PACES), np.inf)
+    slow = np.stack([_slowed(positions[k, chosen[k]], start[k], pace, wait) for pace, wait in YIELDS]) if start is not None else None
+    paces = depth(slow) if slow is not None else np.full(len(YIELDS), np.inf)
     if min(samples.min(), paces.min()) > now - DEPTH_GAIN:
         return False
     if samples.min() <= paces.min():
         chosen[k] = int(np.flatnonzero(samples == samples.min())[np.argmin(losses[k][samples == samples.min()])])
     else:
         best = int(np.argmin(paces))
-        positions[k, chosen[k]] = slow[best]
-        if speeds is not None:
-            speeds[k, chosen[k]] *= YIELD_PACES[best]
+        _take_yield(positions, speeds, chosen, k, slow[best], *YIELDS[best])
     return True
 
 
