@@ -101,3 +101,14 @@ def test_overlaps_are_kept_out_of_every_step_the_loop_executes_the_last_plan_to_
     done = loop.execute(scene([{"id": "a", "position": [0, 0]}], duration=16.0), Recorder(), PlanFollower(), 2.0)
     times = list(done.plans.start_times) + [done.state.time]
     assert Recorder.expected == [round((b - a) / 0.1) for a, b in zip(times, times[1:])] == [20] * 6 + [40]
+
+
+def test_turning_round_from_a_backward_start_speed_stands_and_turns():
+    import math
+    from trace_pace_addon.trace.planner import turn_round
+    pos = np.cumsum(np.tile([[0.1, 0.0]], (20, 1)), axis=0)
+    head = np.zeros(20)
+    start = np.zeros(2)
+    turn_round(pos, head, start, heading=0.0, speed=-0.4, angle=math.pi, dt=0.1)  # crashed: negative repeat
+    assert np.isfinite(pos).all() and np.allclose(pos[0], start)  # no braking run-out: it turns where it is
+    assert head[-1] == np.float64(math.pi) and pos[-1][0] < 0  # then walks the sample turned round

@@ -882,6 +882,7 @@ def turn_round(pos: np.ndarray, head: np.ndarray, start: np.ndarray, heading: fl
     """In place: stop (at STOP_DECELERATION from `speed` along `heading`), turn by `angle` standing (at
     TURN_RATE), then walk the sampled path turned by `angle` about its start and moved to where it stopped."""
     horizon = len(pos)
+    speed = max(float(speed), 0.0)  # a start speed signed along the heading (walking backwards) stops at once
     v0 = speed * np.array([math.cos(heading), math.sin(heading)])
     stop = math.ceil(speed / STOP_DECELERATION / dt)
     turn = math.ceil(abs(angle) / TURN_RATE / dt)
