@@ -81,6 +81,7 @@ bpy.data.objects.remove(bpy.data.objects["Cube"])
 prefs = bpy.context.preferences.addons["bl_ext.user_default.trace_pace"].preferences
 assert {i.identifier for i in settings.bl_rna.properties["motion"].enum_items} == {"kinematic", "physics"}
 assert ("prop", "motion") in draw(sidebar.CROWD_PT_main)  # the choice sits next to Animate
+assert ("prop", "physics_clearance") in draw(sidebar.CROWD_PT_settings)
 
 a = agent(-2.0, 0.0, goal=(2.0, 0.0))
 b = agent(2.0, 1.0, heading=3.14, goal=(-2.0, 1.0))
