@@ -78,3 +78,23 @@ def run_bpy(script: str, tmp_path: Path, timeout: float = 120, env: dict | None 
     if proc.returncode != 0:
         raise AssertionError(f"bpy script failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}")
     return proc.stdout
+
+
+# For run_bpy scripts: one agent, and the worker replaced by a recorder of its command line (`seen`)
+CAPTURE = '''
+from bl_ext.user_default.trace_pace.operators import jobs, worker_client
+from bl_ext.user_default.trace_pace.trace_pace_addon import cli, worker
+settings = bpy.context.scene.trace_pace
+bpy.data.objects.remove(bpy.data.objects["Cube"])
+prefs = bpy.context.preferences.addons["bl_ext.user_default.trace_pace"].preferences
+prefs.python_path = sys.executable
+agent(-3.0, 0.0, goal=(3.0, 0.0))
+seen = []
+
+class Capture:  # stands in for the worker process: records its arguments
+    def __init__(self, python, args, folder):
+        seen.append([str(a) for a in args])
+
+worker_client.WorkerJob = Capture
+'''
+

@@ -1,23 +1,9 @@
 """The panel's Physics Clearance reaches the engine worker's command line for physics motion only, with bpy."""
-from blender_session import run_bpy
+from blender_session import CAPTURE, run_bpy
 
 
 def test_physics_clearance_reaches_the_worker_for_physics_motion(tmp_path):
-    run_bpy('''
-from bl_ext.user_default.trace_pace.operators import jobs, worker_client
-from bl_ext.user_default.trace_pace.trace_pace_addon import worker
-settings = bpy.context.scene.trace_pace
-bpy.data.objects.remove(bpy.data.objects["Cube"])
-prefs = bpy.context.preferences.addons["bl_ext.user_default.trace_pace"].preferences
-prefs.python_path = sys.executable
-agent(-3.0, 0.0, goal=(3.0, 0.0))
-seen = []
-
-class Capture:  # stands in for the worker process: records its arguments
-    def __init__(self, python, args, folder):
-        seen.append([str(a) for a in args])
-
-worker_client.WorkerJob = Capture
+    run_bpy(CAPTURE + '''
 
 def job_args():
     jobs._EngineJob(bpy.context, True).discard()

@@ -1,24 +1,10 @@
 """The panel's sampler options (Solver, Eta, Guidance Scale, Warm-Start Steps) reach the engine worker's command
 line, with bpy."""
-from blender_session import run_bpy
+from blender_session import CAPTURE, run_bpy
 
 
 def test_panel_sampler_options_reach_the_worker(tmp_path):
-    run_bpy('''
-from bl_ext.user_default.trace_pace.operators import jobs, worker_client
-from bl_ext.user_default.trace_pace.trace_pace_addon import cli, worker
-settings = bpy.context.scene.trace_pace
-bpy.data.objects.remove(bpy.data.objects["Cube"])
-prefs = bpy.context.preferences.addons["bl_ext.user_default.trace_pace"].preferences
-prefs.python_path = sys.executable
-agent(-3.0, 0.0, goal=(3.0, 0.0))
-seen = []
-
-class Capture:  # stands in for the worker process: records its arguments
-    def __init__(self, python, args, folder):
-        seen.append([str(a) for a in args])
-
-worker_client.WorkerJob = Capture
+    run_bpy(CAPTURE + '''
 settings.planner = 'trace'
 
 def job_args():
