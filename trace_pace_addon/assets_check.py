@@ -17,7 +17,7 @@ import hashlib
 from pathlib import Path
 from typing import Optional
 
-from .pipeline import PipelineError
+from .errors import PipelineError
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 MANIFEST = "CHECKSUMS.sha256"

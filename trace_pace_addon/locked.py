@@ -27,7 +27,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from .crowd_state import PLAN_DT, CrowdState, Plan
-from .pipeline import PipelineError
+from .errors import PipelineError
 from .progress import Progress, ensure
 from .result import CrowdResult
 from .scene import CrowdScene

@@ -5,15 +5,14 @@ optional stage fails with a message that says which one.
 """
 from __future__ import annotations
 
-import pickle
 import re
-import zipfile
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
 from .clearance import PHYSICS_CLEARANCE, WithClearance
+from .errors import UNREADABLE, PipelineError, unreadable_asset  # noqa: F401  (re-exported for callers)
 from .progress import Progress, ensure
 from .result import MOTION_KEYS, OPTIONAL_MOTION_KEYS, CrowdResult
 from .scene import CrowdScene
@@ -22,20 +21,6 @@ PLANNERS = ("orca", "trace")
 MOTIONS = ("none", "kinematic", "physics")
 REPLAN_HORIZON = 5.2  # seconds an ORCA plan looks ahead when it replans from simulated states
 REPLAN_EVERY = 2.0
-
-
-class PipelineError(RuntimeError):
-    """A stage could not run (missing weights, unknown planner); the message says what to do."""
-
-
-# what a damaged file raises (torch's weights-only unpickler and numpy's zip reader included)
-UNREADABLE = (OSError, EOFError, ValueError, KeyError, RuntimeError, TypeError, IndexError, zipfile.BadZipFile,
-              pickle.UnpicklingError)
-
-
-def unreadable_asset(what: str, path, error: Exception, restore: str) -> PipelineError:
-    """The one-line error for a bundled file that exists but cannot be read (truncated, bit-flipped, wrong keys)."""
-    return PipelineError(f"{what} {str(path)!r} cannot be read ({type(error).__name__}); {restore}")
 
 
 def make_planner(planner: str = "orca", planner_options: Optional[dict] = None, replanning: bool = False):

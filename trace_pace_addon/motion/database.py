@@ -96,7 +96,7 @@ def load_database(path=None) -> MotionDatabase:
         raise FileNotFoundError(f"motion database {path} not found; build it with "
                                 "python -m trace_pace_addon.motion.database --mocap ../shared/mocap")
     from ..assets_check import verify_asset
-    from ..pipeline import UNREADABLE, unreadable_asset
+    from ..errors import UNREADABLE, unreadable_asset
     verify_asset(path)
     try:
         return _read_database(path)

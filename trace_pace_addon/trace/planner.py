@@ -109,7 +109,7 @@ def load_model(weights: Optional[str | Path] = None) -> tuple[TraceModel, TraceC
 
 @functools.lru_cache(maxsize=2)
 def _load(path: str, mtime: float) -> tuple[TraceModel, TraceConfig]:
-    from ..pipeline import UNREADABLE, unreadable_asset
+    from ..errors import UNREADABLE, unreadable_asset
     try:
         cfg = TraceConfig.from_json(Path(path).with_name("config.json"))
         model = TraceModel(cfg.model, Normaliser.from_lists(cfg.norm_add, cfg.norm_div))

@@ -20,7 +20,7 @@ from typing import Callable, Optional, Sequence, Union
 import numpy as np
 import torch
 
-from ..pipeline import PipelineError
+from ..errors import PipelineError
 from ..progress import Progress, ensure
 from .dataset import NO_MAP_FILL
 from .diffusion import SOLVERS, Schedule, Stepper, classifier_free
