@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from .env import ACTION_SCALE, EnvConfig, TrackingEnv
+from .mirror import mirror_act, mirror_obs
 from .policy import ActorCritic
 
 
@@ -47,6 +48,9 @@ class TrainConfig:
     clip: float = 0.2
     max_grad_norm: float = 1.0
     target_kl: float = 0.01
+    # PACER's symmetry loss, 50 * mean((mirror(pi(o)) - pi(mirror(o)))^2) with actions of pi rad per unit,
+    # is ~5 per rad^2 of mismatch; our actions are 0.3 rad per unit (env.ACTION_SCALE), so 0.5 matches it.
+    symmetry_weight: float = 0.0
     hidden: list = field(default_factory=lambda: [512, 256])
     init_log_std: float = -1.0
     # Assist curriculum: falls per 10 s of simulated time (an EMA over epochs) decide the direction.
@@ -155,12 +159,19 @@ def gae(rewards, values, dones, last_value, gamma, lam):
     return adv, adv + values
 
 
+def symmetry_error(policy, obs: torch.Tensor) -> torch.Tensor:
+    """Mean squared gap between the mirrored action of a state and the action of the mirrored state."""
+    mean = policy.actor(policy.norm(obs))
+    mirrored = policy.actor(policy.norm(mirror_obs(obs)))
+    return ((mirror_act(mean) - mirrored) ** 2).mean()
+
+
 def ppo_update(policy, optimizer, batch, config: TrainConfig) -> dict:
     obs, actions, old_logp, adv, returns = batch
     n = len(obs)
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     size = n // config.minibatches
-    kls = []
+    kls, sym = [], []
     for _ in range(config.update_epochs):
         order = torch.randperm(n)
         for start in range(0, n, size):
@@ -171,8 +182,13 @@ def ppo_update(policy, optimizer, batch, config: TrainConfig) -> dict:
             ratio = log_ratio.exp()
             pg = -torch.min(ratio * adv[idx], ratio.clamp(1 - config.clip, 1 + config.clip) * adv[idx]).mean()
             v_loss = 0.5 * ((policy.value(obs[idx]) - returns[idx]) ** 2).mean()
+            loss = pg + v_loss
+            if config.symmetry_weight > 0:
+                sym_loss = symmetry_error(policy, obs[idx])
+                loss = loss + config.symmetry_weight * sym_loss
+                sym.append(sym_loss.item())
             optimizer.zero_grad()
-            (pg + v_loss).backward()
+            loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), config.max_grad_norm)
             optimizer.step()
             with torch.no_grad():
@@ -184,7 +200,8 @@ def ppo_update(policy, optimizer, batch, config: TrainConfig) -> dict:
             group["lr"] = max(group["lr"] / 1.5, 1e-5)
         elif kl < 0.5 * config.target_kl:
             group["lr"] = min(group["lr"] * 1.5, 1e-3)
-    return {"kl": kl, "lr": optimizer.param_groups[0]["lr"], "value_loss": v_loss.item()}
+    return {"kl": kl, "lr": optimizer.param_groups[0]["lr"], "value_loss": v_loss.item(),
+            "symmetry": float(np.mean(sym)) if sym else 0.0}
 
 
 # ---------------------------------------------------------------- the run
@@ -245,13 +262,8 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
     pool.set_assist(state["assist"])
     obs = torch.from_numpy(pool.reset())
     num_envs = config.workers * config.envs_per_worker
-    log_path = run_dir / "progress.csv"
-    new_log = not log_path.exists()
-    log_file = log_path.open("a", newline="")
+    log_file = _open_log(run_dir / "progress.csv")
     log = csv.writer(log_file)
-    if new_log:
-        log.writerow(["epoch", "samples", "hours", "reward", "falls_per_10s", "assist", "assist_force_mean",
-                      "assist_force_max", "kl", "lr", "value_loss", "samples_per_s"])
     started = time.time()
     last_save = started
     base_seconds = state["seconds"]
@@ -311,11 +323,12 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
                           round(float(torch.stack(buf_rew).mean()), 4), round(fall_rate, 3), round(state["assist"], 3),
                           round(float(forces.mean()), 1), round(float(forces.max()), 1), round(stats["kl"], 5),
                           f"{stats['lr']:.2e}", round(stats["value_loss"], 4),
-                          round(samples / (time.time() - epoch_start))])
+                          round(samples / (time.time() - epoch_start)), round(stats["symmetry"], 5)])
             log_file.flush()
             if state["epoch"] % 10 == 0:
                 print(f"epoch {state['epoch']} samples {state['samples']:,} reward {torch.stack(buf_rew).mean():.3f} "
-                      f"falls/10s {fall_rate:.2f} assist {state['assist']:.3f} force {forces.mean():.0f} N", flush=True)
+                      f"falls/10s {fall_rate:.2f} assist {state['assist']:.3f} force {forces.mean():.0f} N "
+                      f"symmetry {stats['symmetry']:.4f}", flush=True)
             if state["epoch"] % config.refresh_clips_every == 0:
                 pool.refresh()
                 obs = torch.from_numpy(pool.reset())
@@ -326,6 +339,29 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
         _save(policy, optimizer, state, config, run_dir)
         log_file.close()
         pool.close()
+
+
+LOG_COLUMNS = ["epoch", "samples", "hours", "reward", "falls_per_10s", "assist", "assist_force_mean", "assist_force_max",
+               "kl", "lr", "value_loss", "samples_per_s", "symmetry"]
+
+
+def _open_log(path: Path):
+    """progress.csv for appending; a log from before a column was added gets it (empty on its old rows)."""
+    if path.exists():
+        with path.open(newline="") as f:
+            rows = list(csv.reader(f))
+        if rows and rows[0] != LOG_COLUMNS:
+            missing = len(LOG_COLUMNS) - len(rows[0])
+            if rows[0] != LOG_COLUMNS[:len(rows[0])] or missing <= 0:
+                raise ValueError(f"{path}: unknown columns {rows[0]} (expected {LOG_COLUMNS})")
+            tmp = path.with_name(path.name + ".part")
+            with tmp.open("w", newline="") as f:
+                csv.writer(f).writerows([LOG_COLUMNS] + [r + [""] * missing for r in rows[1:]])
+            tmp.replace(path)
+        return path.open("a", newline="")
+    log_file = path.open("w", newline="")
+    csv.writer(log_file).writerow(LOG_COLUMNS)
+    return log_file
 
 
 def _save(policy, optimizer, state, config, run_dir: Path) -> None:
