@@ -147,6 +147,8 @@ class _EngineJob:
                     raise WorkerError(f"Motion database missing: {MOTION_DATABASE} (needed by {settings.motion} motion)")
                 if settings.motion == 'physics':
                     args += ["--policy", physics_policy(context), "--clearance", round(settings.physics_clearance, 3)]
+                    if not settings.physics_speed_cap:
+                        args += ["--speed-cap", 0]  # the engine's default is the tracker's own training speed
                 args += ["--motion", settings.motion, "--bodies"]
             prefs = preferences.get(context)
             if prefs is not None and prefs.allow_outside_files:  # the artist's explicit choice (issue 14)

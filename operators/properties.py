@@ -87,6 +87,9 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
                                      "agent were at least this wide a disc, since simulated bodies swing their "
                                      "arms and legs (0 = the agents' own radii)", default=0.45, min=0.0, max=1.0,
                                      unit='LENGTH')
+    physics_speed_cap: BoolProperty(name="Physics Speed Cap", description="Physics motion: slow every plan along "
+                                    "its path to the physics tracker's training top speed (2 m/s for the bundled "
+                                    "one); off = follow plans at their own speed", default=True)
     duration: FloatProperty(name="Duration", default=10.0, min=0.1, max=600.0, unit='TIME')
     seed: IntProperty(name="Seed", default=0, min=0)
     samples: IntProperty(name="Samples", description="TRACE samples per agent", default=20, min=1, max=200)

@@ -1,4 +1,4 @@
-"""The panel's Physics Clearance reaches the engine worker's command line for physics motion only, with bpy."""
+"""The panel's Physics Clearance and Physics Speed Cap reach the engine worker's command line for physics motion only, with bpy."""
 from blender_session import CAPTURE, run_bpy
 
 
@@ -17,5 +17,11 @@ assert abs(settings.physics_clearance - 0.45) < 1e-6, settings.physics_clearance
 assert worker.build_parser().parse_args(args).clearance == 0.45, args
 settings.physics_clearance = 0.0
 assert worker.build_parser().parse_args(job_args()).clearance == 0.0, seen[-1]
+# the speed cap: on by default (the engine's default, the tracker's training speed), off sends 0
+assert settings.physics_speed_cap and worker.build_parser().parse_args(args).speed_cap is None, args
+settings.physics_speed_cap = False
+assert worker.build_parser().parse_args(job_args()).speed_cap == 0.0, seen[-1]
+settings.motion = 'kinematic'
+assert "--speed-cap" not in job_args(), seen[-1]
 print("OK")
 ''', tmp_path)

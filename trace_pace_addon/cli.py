@@ -114,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--clearance", type=float, default=PHYSICS_CLEARANCE,
                    help=f"physics: plan as if every agent's disc were at least this wide (m, default "
                         f"{PHYSICS_CLEARANCE:g}: simulated bodies swing their arms; 0 = the scene's radii)")
+    p.add_argument("--speed-cap", type=float, default=None,
+                   help="physics: retime every plan along its path to at most this speed (m/s; default: the tracker's "
+                        "training top speed, 2.0 for the bundled one; 0 = no cap)")
     p.add_argument("--usd", help="also write the crowd as UsdSkel (.usd, .usda or .usdc)")
     p.add_argument("--instanced", action="store_true", help="USD: one prototype per body shape, instanced agents")
 
@@ -125,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-physics", action="store_true",
                    help="skip the closed loop with physics-simulated humanoids (result_physics.npz, "
                         "crowd_physics.usdc, preview_physics.png)")
+    p.add_argument("--speed-cap", type=float, default=None,
+                   help="physics: retime every plan along its path to at most this speed (m/s; default: the tracker's "
+                        "training top speed, 2.0 for the bundled one; 0 = no cap)")
 
     for name, helptext in (("data", "generate datasets and training-sample caches"),
                            ("train", "train a model (train trace --config FILE)"),
@@ -167,7 +173,8 @@ def _cmd_plan(args, motion: Optional[str]) -> int:
     else:
         result = run_pipeline(scene, args.planner, motion, _progress(), planner_options(args),
                               policy=getattr(args, "policy", None),
-                              clearance=getattr(args, "clearance", PHYSICS_CLEARANCE))
+                              clearance=getattr(args, "clearance", PHYSICS_CLEARANCE),
+                              speed_cap=getattr(args, "speed_cap", None))
     out = Path(args.out)
     with atomic_output(out, "--out") as staged:  # --out last: a failed USD leaves both earlier files as they were
         result.save(staged, atomic=False)
@@ -221,13 +228,13 @@ def _cmd_demo(args) -> int:
         written.append(f"plan_{other}.png")
         print(f"{other}: {_plan_summary(scene, compared)}")
     if not args.no_physics:
-        written += _demo_physics(scene, args.planner, out)
+        written += _demo_physics(scene, args.planner, out, args.speed_cap)
     for name in written:
         print(f"wrote {out / name}")
     return 0
 
 
-def _demo_physics(scene, planner: str, out: Path) -> list[str]:
+def _demo_physics(scene, planner: str, out: Path, speed_cap: Optional[float] = None) -> list[str]:
     """The full system on the demo scene: the planner replans every 2 s from the simulated humanoids."""
     import time
 
@@ -235,7 +242,7 @@ def _demo_physics(scene, planner: str, out: Path) -> list[str]:
     from .pipeline import run_pipeline, write_usd
     from .plot import plot_motion_preview
     start = time.perf_counter()
-    result = run_pipeline(scene, planner, "physics", _progress())
+    result = run_pipeline(scene, planner, "physics", _progress(), speed_cap=speed_cap)
     simulated = time.perf_counter()
     result.save(out / "result_physics.npz")
     write_usd(result, out / "crowd_physics.usdc")

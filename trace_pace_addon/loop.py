@@ -94,8 +94,7 @@ def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_ever
         plan = planner.plan(state, progress.sub(lo, mid, f"{planner.name.upper()} {stage}"))
         if abs(plan.dt - state.dt) > 1e-9:
             raise ValueError(f"planner {planner.name}: plans at {plan.dt} s steps, the loop runs at {state.dt} s")
-        # a plan that reaches the end of the scene is followed to the end (the TRACE planner always did)
-        keep = left if plan.steps >= left else min(every, plan.steps)
+        keep = followed_steps(plan.steps, left, every)
         starts.append(state.time)
         plan_positions.append(np.asarray(plan.positions))
         plan_headings.append(np.asarray(plan.headings))
@@ -112,6 +111,12 @@ def execute(scene: CrowdScene, planner: Planner, follower: Follower, replan_ever
                      planned_positions=np.concatenate([p for p, _ in planned], 1),
                      planned_headings=np.concatenate([h for _, h in planned], 1),
                      plans=Plans.stack(starts, plan_positions, plan_headings))
+
+
+def followed_steps(plan_steps: int, left: int, every: int) -> int:
+    """How many frames of a plan the loop follows, with `left` steps of the scene to go: all of them to the
+    scene's end where the plan reaches it (the TRACE planner always did), else `every` (or the plan's all)."""
+    return left if plan_steps >= left else min(every, plan_steps)
 
 
 def run(scene: CrowdScene, planner: Planner, follower: Follower, replan_every: float = 2.0,

@@ -16,6 +16,7 @@ from .errors import UNREADABLE, PipelineError, unreadable_asset  # noqa: F401  (
 from .progress import Progress, ensure
 from .result import MOTION_KEYS, OPTIONAL_MOTION_KEYS, CrowdResult
 from .scene import CrowdScene
+from .speed_cap import WithSpeedCap, capped_paths, check_cap, tracker_speed_cap
 
 PLANNERS = ("orca", "trace")
 MOTIONS = ("none", "kinematic", "physics")
@@ -54,19 +55,21 @@ def plan(scene: CrowdScene, planner: str = "orca", progress: Optional[Progress] 
 
 def animate(scene: CrowdScene, result: Optional[CrowdResult] = None, motion: str = "kinematic",
             progress: Optional[Progress] = None, policy: Optional[str] = None, planner: str = "trace",
-            planner_options: Optional[dict] = None, clearance: float = PHYSICS_CLEARANCE) -> CrowdResult:
+            planner_options: Optional[dict] = None, clearance: float = PHYSICS_CLEARANCE,
+            speed_cap: Optional[float] = None) -> CrowdResult:
     """Full-body motion: kinematic (motion matching) or physics (PACER-style humanoids in MuJoCo; `policy` =
     tracker weights, default assets/pace/tracker.pt).
 
-    With a `result`, its plans are given motion as they are (open loop). Without one, the scene is planned
-    with `planner`; physics then runs the closed loop: plan 5.2 s, simulate 2 s, replan from the simulated
-    states, until the scene's duration, planning with discs of at least `clearance` (see run_pipeline).
+    With a `result`, its plans are given motion as they are (open loop; physics retimes them first to
+    `speed_cap`, see physics_speed_cap). Without one, the scene is planned with `planner`; physics then runs
+    the closed loop: plan 5.2 s, simulate 2 s, replan from the simulated states, until the scene's
+    duration, planning with discs of at least `clearance` (see run_pipeline).
     """
     progress = ensure(progress)
     if motion not in MOTIONS:
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
     if result is None:
-        return run_pipeline(scene, planner, motion, progress, planner_options, policy, clearance)
+        return run_pipeline(scene, planner, motion, progress, planner_options, policy, clearance, speed_cap)
     if motion == "none":
         return result
     from .motion.body import BodyShape
@@ -81,6 +84,11 @@ def animate(scene: CrowdScene, result: Optional[CrowdResult] = None, motion: str
                                           seed=scene.seed, progress=progress)
     else:
         from .pace.follow import follow_plans, obstacles_from_scene
+        cap = physics_speed_cap(speed_cap, policy)
+        if cap:  # the open loop follows the plans as retimed: they are what the bodies were asked to walk
+            result.plan_positions, result.plan_headings, capped = capped_paths(
+                result.plan_positions, result.plan_headings, result.plan_dt, cap)
+            result.extras.update(capped)
         out = follow_plans(result.plan_positions, result.plan_headings, result.plan_dt, shapes, heightfield,
                            obstacles_from_scene(scene), fps=scene.fps, seed=scene.seed, policy_path=policy,
                            progress=progress)
@@ -92,16 +100,19 @@ def animate(scene: CrowdScene, result: Optional[CrowdResult] = None, motion: str
 
 def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str] = None,
                  progress: Optional[Progress] = None, planner_options: Optional[dict] = None,
-                 policy: Optional[str] = None, clearance: float = PHYSICS_CLEARANCE) -> CrowdResult:
+                 policy: Optional[str] = None, clearance: float = PHYSICS_CLEARANCE,
+                 speed_cap: Optional[float] = None) -> CrowdResult:
     """Plan every agent of `scene`, then (optionally) give each plan full-body motion; physics runs the
     closed loop (the planner replans every 2 s from the simulated bodies), planning with every agent's
-    disc widened to `clearance` (clearance.py; 0 = the scene's own radii)."""
+    disc widened to `clearance` (clearance.py; 0 = the scene's own radii) and every plan retimed to at
+    most `speed_cap` m/s (speed_cap.py; None = the tracker's training speed, 0 = no cap)."""
     progress = ensure(progress)
     motion = motion or "none"
     if motion not in MOTIONS:
         raise PipelineError(f"motion: unknown motion {motion!r} (choose from {', '.join(MOTIONS)})")
     if not 0.0 <= clearance <= 1.0:  # before any work
         raise PipelineError(f"clearance: {clearance:g} m is outside 0-1 m (0 = plan with the scene's own agent radii)")
+    cap = physics_speed_cap(speed_cap, policy) if motion == "physics" else 0.0
     options = dict(planner_options or {})
     if options.pop("value_guidance", False):
         if motion != "physics" or planner != "trace":
@@ -120,9 +131,14 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
         from .pace.follow import PhysicsFollower
 
         follower = PhysicsFollower(scene, policy_path=policy)
-        loop_planner = WithClearance(make_planner(planner, planner_options, replanning=True), scene, clearance)
+        loop_planner = make_planner(planner, planner_options, replanning=True)
+        if cap:
+            loop_planner = WithSpeedCap(loop_planner, cap, REPLAN_EVERY)
+        loop_planner = WithClearance(loop_planner, scene, clearance)
         result = run(scene, loop_planner, follower, REPLAN_EVERY, progress=progress)
         result.extras.update(follower.extras())
+        if cap:
+            result.extras["speed_cap"] = np.float32(cap)
         result.validate()
         progress.report(1.0, "done")
         return result
@@ -131,6 +147,17 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
     result = animate(scene, result, motion, progress.sub(plan_share, 1.0, f"{motion} motion: "), policy=policy)
     progress.report(1.0, "done")
     return result
+
+
+def physics_speed_cap(speed_cap: Optional[float], policy: Optional[str] = None) -> float:
+    """The speed (m/s) physics plans are retimed to: `speed_cap`, or with None the tracker's training top
+    speed (its file's recorded max_speed; speed_cap.py); 0 = no cap. PipelineError naming a bad value."""
+    if speed_cap is None:
+        return tracker_speed_cap(policy)
+    try:
+        return check_cap(speed_cap)
+    except ValueError as e:
+        raise PipelineError(str(e)) from None
 
 
 def check_usd_path(path: str | Path) -> Path:

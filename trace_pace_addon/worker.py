@@ -1,7 +1,7 @@
 """The engine as a worker process for the Blender add-on (or any client that speaks JSON lines).
 
     python -m trace_pace_addon.worker --scene SCENE.json --out RESULT.npz --planner orca|trace
-        --motion none|kinematic|physics [--policy FILE] [--clearance M] [--bodies] [--usd OUT.usdc [--instanced]]
+        --motion none|kinematic|physics [--policy FILE] [--clearance M] [--speed-cap V] [--bodies] [--usd OUT.usdc [--instanced]]
         [--plan-from PLAN.npz [--only ID,ID]] [--samples N --seed S ...]
     python -m trace_pace_addon.worker --from-result IN.npz [--out RESULT.npz] [--bodies]
         [--usd OUT.usdc [--fps F] [--frame-start S]]
@@ -64,6 +64,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", help="physics tracker weights (default assets/pace/tracker.pt)")
     p.add_argument("--clearance", type=float, default=PHYSICS_CLEARANCE,
                    help="physics: plan every agent's disc at least this wide (m; 0 = the scene's radii)")
+    p.add_argument("--speed-cap", type=float, default=None,
+                   help="physics: retime plans to at most this speed (m/s; default the tracker's training speed; 0 = no cap)")
     p.add_argument("--bodies", action="store_true", help="add rest skeletons and skinned bodies for baking")
     p.add_argument("--usd", help="also write the crowd as UsdSkel (.usd, .usda or .usdc)")
     p.add_argument("--instanced", action="store_true")
@@ -178,7 +180,8 @@ def run(args, progress: Progress) -> Path:
         else:
             from .pipeline import run_pipeline
             result = run_pipeline(scene, args.planner, args.motion, progress.sub(0.0, share),
-                                  planner_options(args) or None, policy=args.policy, clearance=args.clearance)
+                                  planner_options(args) or None, policy=args.policy, clearance=args.clearance,
+                                  speed_cap=args.speed_cap)
     else:
         result = CrowdResult.load(args.from_result)
     if args.out is None and not (args.from_result and args.usd):

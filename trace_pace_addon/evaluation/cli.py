@@ -127,6 +127,8 @@ def eval_physics(argv: Optional[list[str]] = None, system: bool = False) -> int:
     p.add_argument("--radius", type=float, default=0.3, help="agents' disc radius in the scenes (m)")
     p.add_argument("--clearance", type=float, default=PHYSICS_CLEARANCE,
                    help=f"the planners see discs at least this wide (m, default {PHYSICS_CLEARANCE:g}; 0 = --radius)")
+    p.add_argument("--speed-cap", type=float, default=None,
+                   help="retime the plans to at most this speed (m/s; default: the tracker's training top speed; 0 = no cap)")
     p.add_argument("--out", default=None, help="write the table here (e.g. docs/results/pacer.md)")
     p.add_argument("--value", default=None, help="task value for the trace_value row (default assets/pace/value.pt)")
     args = p.parse_args(argv)
@@ -134,6 +136,7 @@ def eval_physics(argv: Optional[list[str]] = None, system: bool = False) -> int:
     options = kind(agents=args.agents, seconds=args.seconds, scenes=args.scenes, seed=args.seed,
                    settings=tuple(s for s in args.settings.split(",") if s),
                    plans=tuple(s for s in args.plans.split(",") if s), policy=args.policy, style=args.style, radius=args.radius, clearance=args.clearance,
+                   speed_cap=args.speed_cap,
                    **({"value": Path(args.value) if args.value else None} if system else {}))
     try:
         options.check()

@@ -33,6 +33,7 @@ from ..pace.style import StyleScore
 from ..pace.terrains import training_terrain
 from ..pace.world import Obstacle3D
 from ..clearance import PHYSICS_CLEARANCE, widened
+from ..speed_cap import capped_paths, check_cap, tracker_speed_cap
 from ..scene import CrowdScene
 from ..terrain import Heightfield
 
@@ -58,6 +59,7 @@ class PacerEvalOptions:
     style: Optional[str] = None  # style judge; None = the bundled assets/pace/style.pt
     radius: float = 0.3  # agents' disc radius in the settings' scenes (collisions are the bodies' own)
     clearance: float = PHYSICS_CLEARANCE  # the planners see discs at least this wide (clearance.py)
+    speed_cap: Optional[float] = None  # m/s plans are retimed to (speed_cap.py); None = the tracker's, 0 = off
     trace_options: dict = field(default_factory=dict)  # the TRACE planner's options for the trace rows
 
     ALLOWED_PLANS: ClassVar[tuple[str, ...]] = PLANS
@@ -72,6 +74,12 @@ class PacerEvalOptions:
             raise ValueError(f"--radius: {self.radius:g} m is outside 0.05-0.6 m (starts lie 1.2 m apart)")
         if not 0.0 <= self.clearance <= 0.6:
             raise ValueError(f"--clearance: {self.clearance:g} m is outside 0-0.6 m (starts lie 1.2 m apart)")
+        if self.speed_cap is not None:
+            check_cap(self.speed_cap)
+
+    def cap(self) -> float:
+        """The speed cap in m/s (the tracker's training speed unless given; 0 = none)."""
+        return tracker_speed_cap(self.policy) if self.speed_cap is None else float(self.speed_cap)
 
 
 @dataclass
@@ -207,12 +215,15 @@ def run(options: PacerEvalOptions, progress=print) -> list[dict]:
     mocap = mocap_joint_speeds()
     judge = StyleScore(options.style)
     rows: dict[tuple, list[dict]] = {}
+    cap = options.cap()
     for kind, s, rng, setting in scenes_of(options):
         shapes = random_shapes(rng, options.agents)
         for plan_kind in options.plans:
             start = time.perf_counter()
             pos, head = plans_for(plan_kind, setting, rng, options)
             planned = time.perf_counter() - start
+            if cap:  # what physics follows (and is measured against): the plans retimed to the tracker's speed
+                pos, head, _ = capped_paths(pos, head, 0.1, cap)
             out = follow_plans(pos, head, 0.1, shapes, setting.heightfield, setting.obstacles, fps=30,
                                seed=s, policy_path=options.policy)
             rows.setdefault((kind, plan_kind, "physics"), []).append({
@@ -231,6 +242,11 @@ def run(options: PacerEvalOptions, progress=print) -> list[dict]:
     return averaged(rows)
 
 
+def cap_words(options: PacerEvalOptions) -> str:
+    cap = options.cap()
+    return f"plans retimed to at most {cap:g} m/s (speed_cap.py)" if cap else "plans not speed-capped"
+
+
 def judge_line(options: PacerEvalOptions) -> str:
     info = StyleScore(options.style).info
     held = info.get("held_out_mocap", {}), info.get("held_out_rollouts", {})
@@ -247,7 +263,7 @@ def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
         f"Command: `{command}`", "",
         f"{options.scenes} scene(s) per setting x {options.agents} characters with random bodies, "
         f"{options.seconds:g} s each, seed {options.seed}, agent discs {options.radius:g} m, planned as "
-        f"discs of {max(options.radius, options.clearance):g} m (clearance.py). Fail = fell, or pelvis 0.5 m off its reference, or touched "
+        f"discs of {max(options.radius, options.clearance):g} m (clearance.py), {cap_words(options)}. Fail = fell, or pelvis 0.5 m off its reference, or touched "
         "an obstacle or another agent with more than 50 N (the paper's definition, PACER's contact threshold); its "
         "parts are given, and 'grazed' counts agents that touched at all. Following error: mean pelvis "
         "distance from the plan (m). Skating: horizontal speed of a planted foot (cm per 30 Hz frame). Joint speed: "

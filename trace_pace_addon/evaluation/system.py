@@ -14,7 +14,7 @@ import numpy as np
 from ..result import CrowdResult
 from ..scene import CrowdScene
 from ..pace.style import StyleScore
-from .pacer import (PacerEvalOptions, Setting, averaged, judge_line, mocap_joint_speeds, physics_measures,
+from .pacer import (PacerEvalOptions, Setting, averaged, cap_words, judge_line, mocap_joint_speeds, physics_measures,
                     plans_for, scenes_of)
 
 SYSTEM_ROWS = ("procedural", "orca", "trace_none", "trace", "trace_value")
@@ -70,7 +70,7 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
             if row == "procedural":
                 pos, head = plans_for("procedural", setting, np.random.default_rng((options.seed, s, 1)), options)
                 result = pipeline.animate(scene, CrowdResult(scene.agent_ids, 0.1, pos, head), "physics",
-                                          policy=options.policy)
+                                          policy=options.policy, speed_cap=options.cap())
             else:
                 planner_options = {}
                 if row == "trace_none":
@@ -80,7 +80,7 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
                                                                  setting.heightfield)
                 result = pipeline.run_pipeline(scene, "orca" if row == "orca" else "trace", "physics",
                                                planner_options=planner_options or None, policy=options.policy,
-                                               clearance=options.clearance)
+                                               clearance=options.clearance, speed_cap=options.cap())
             rows.setdefault((kind, row, "physics"), []).append({
                 **physics_measures(result.extras, result.motion, mocap, judge),
                 "follow": float(np.mean(result.extras["physics_reference_error"])),
@@ -95,7 +95,7 @@ def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> 
         "# The full system: TRACE plans, PACER-style physics follows, TRACE replans (the paper's Tables 3 and 4)", "",
         f"Command: `{command}`", "",
         f"{options.scenes} scene(s) per setting x {options.agents} characters, {options.seconds:g} s, seed {options.seed}, "
-        f"agent discs {options.radius:g} m, planned as discs of {max(options.radius, options.clearance):g} m (clearance.py). "
+        f"agent discs {options.radius:g} m, planned as discs of {max(options.radius, options.clearance):g} m (clearance.py), {cap_words(options)}. "
         "Planner rows run the closed loop (plan 5.2 s, simulate 2 s, replan from the simulated bodies); "
         "procedural paths (PACER's training distribution, blind to obstacles and agents) are followed open loop. "
         "trace_none: unguided TRACE; trace: waypoint guidance plus the setting's guidance (terrain: waypoints only; "

@@ -290,7 +290,7 @@ def obstacles_from_scene(scene) -> list[Obstacle3D]:
 
 
 def physics_summary(extras: dict, agent_ids) -> list[str]:
-    """Lines for the CLI: falls with time and place, contact counts, the assist used."""
+    """Lines for the CLI: falls with time and place, contact counts, the assist used, the speed cap."""
     lines = []
     kinds = extras["physics_event_kind"]
     for a, k, t, p in zip(extras["physics_event_agent"], kinds, extras["physics_event_time"],
@@ -304,4 +304,8 @@ def physics_summary(extras: dict, agent_ids) -> list[str]:
                     f"{count['hit_agent']} agent contacts; root assist mean "
                     f"{float(np.mean(extras['physics_assist_force_mean'])):.0f} N, max "
                     f"{float(np.max(extras['physics_assist_force_max'], initial=0.0)):.0f} N")
+    from ..speed_cap import cap_summary
+    capped = cap_summary(extras, agent_ids)
+    if capped:  # right after the counts: the plans the bodies followed were slower than planned
+        lines.insert(1, capped)
     return lines
