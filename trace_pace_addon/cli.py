@@ -280,10 +280,14 @@ def _delegate(command: str, rest: list[str]) -> int:
     if command == "train" and target == "pace":
         from .pace.train import main
         return main(rest) or 0
+    if command == "train" and target == "pace-student":
+        from .pace.student import main
+        return main(rest) or 0
     if command == "eval":
         from .evaluation.cli import main
         return main(target, rest)
-    print("usage: python -m trace_pace_addon train trace|pace --config FILE | pace-value|pace-style --out FILE", file=sys.stderr)
+    print("usage: python -m trace_pace_addon train trace|pace|pace-student --config FILE | pace-value|pace-style --out FILE",
+          file=sys.stderr)
     return 2
 
 

@@ -162,11 +162,15 @@ class Tracker:
         w.data.xfrc_applied[w.bodies[:, 0], 3:] = torque
         return np.linalg.norm(force, axis=1)
 
+    def reference_targets(self) -> np.ndarray:
+        """(N, 69) the reference's hinge angles at the next frame: the PD targets of a zero action."""
+        return self.bank.hinges[self.clip, np.minimum(self.frame + 1, self.bank.frames - 1)]
+
     def advance(self, actions: np.ndarray) -> None:
         """One control step: PD targets = next reference pose + residual actions, assist, physics."""
         w, b, d = self.world, self.bank, self.world.data
         c, f = self.clip, np.minimum(self.frame + 1, b.frames - 1)
-        d.ctrl[w.actuators] = b.hinges[c, f] + ACTION_SCALE * np.clip(actions, -4.0, 4.0)
+        d.ctrl[w.actuators] = self.reference_targets() + ACTION_SCALE * np.clip(actions, -4.0, 4.0)
         force_sum = np.zeros(w.size)
         for _ in range(SUBSTEPS):
             pos, quat, _, vel, angvel, _, _ = self.state()

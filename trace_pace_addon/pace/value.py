@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from ..terrain import Heightfield
-from .env import EnvConfig, TrackingEnv, heading_of_root
+from .env import EnvConfig, Tracker, TrackingEnv, heading_of_root
 from .policy import mlp
 
 DEFAULT_VALUE = Path(__file__).resolve().parents[2] / "assets" / "pace" / "value.pt"
@@ -64,7 +64,7 @@ def _torch_heights(hf: Heightfield, xy: torch.Tensor) -> torch.Tensor:
 
 def load_value(path) -> TaskValue:
     from ..assets_check import verify_asset
-    from ..pipeline import UNREADABLE, unreadable_asset
+    from ..errors import UNREADABLE, unreadable_asset
     verify_asset(path)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
@@ -103,20 +103,26 @@ class ValueGuidance:
 # ---------------------------------------------------------------- fitting to the tracker's returns
 
 
-def _env_features(env: TrackingEnv) -> np.ndarray:
-    """Features of every env's plan from its current frame, in its body's heading frame."""
-    b = env.bank
-    pos, quat = env.state()[:2]
+def trajectory_observation(tracker: Tracker) -> tuple[np.ndarray, np.ndarray]:
+    """PACER's trajectory observation of every humanoid: its plan's next POINTS points (N, 10, 2) in its
+    heading frame, and their terrain height above the ground under it (N, 10), from its current frame."""
+    b = tracker.bank
+    pos, quat = tracker.state()[:2]
     heading = heading_of_root(quat)
-    t = env.frame / 30.0
-    plan = b.plan_positions[env.clip]  # (N, T, 2), 10 Hz from the clip's start
+    t = tracker.frame / 30.0
+    plan = b.plan_positions[tracker.clip]  # (N, T, 2), 10 Hz from the clip's start
     idx = np.minimum(np.round((t[:, None] + SPACING * np.arange(1, POINTS + 1)) * 10).astype(int), plan.shape[1] - 1)
     pts = plan[np.arange(len(idx))[:, None], idx]
     rel = pts - pos[:, None, :2]
     c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
     local = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
-    hf = env.world.heightfield
-    heights = hf.height_at(pts) - hf.height_at(pos[:, :2])[:, None]
+    hf = tracker.world.heightfield
+    return local, hf.height_at(pts) - hf.height_at(pos[:, :2])[:, None]
+
+
+def _env_features(env: TrackingEnv) -> np.ndarray:
+    """Features of every env's plan from its current frame, in its body's heading frame."""
+    local, heights = trajectory_observation(env)
     return features(torch.from_numpy(local), torch.from_numpy(heights)).numpy().astype(np.float32)
 
 

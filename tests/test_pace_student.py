@@ -1,0 +1,88 @@
+"""The PACER-observation student: its observation, the teacher's labels, and a tiny distillation run."""
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from trace_pace_addon.motion.body import BodyShape
+from trace_pace_addon.pace.env import Tracker
+from trace_pace_addon.pace.follow import load_tracker
+from trace_pace_addon.pace.reference import make_bank
+from trace_pace_addon.pace.student import (GRID_POINTS, OBS_SIZE, SELF_SIZE, StudentConfig, distil, height_map,
+                                           load_student, residual_actions, student_observation, teacher_targets)
+from trace_pace_addon.pace.value import trajectory_observation
+from trace_pace_addon.pace.world import build_world
+from trace_pace_addon.terrain import Heightfield
+
+SLOPE = 0.1  # rise per metre along +x
+
+
+def _ramp_tracker():
+    hf = Heightfield((-20.0, -20.0), 0.25, SLOPE * (-20.0 + 0.25 * np.arange(161))[None, :].repeat(161, 0))
+    shapes = [BodyShape(), BodyShape(height=1.6)]
+    bank = make_bank(shapes, 1, np.random.default_rng(1), seconds=4.0, max_speed=1.5, height_at=hf.height_at)
+    world = build_world(shapes, heightfield=hf, collide_agents=False)
+    tracker = Tracker(world, bank, shapes, assist=0.4)
+    tracker.place(np.arange(2), np.arange(2), np.array([10, 30]))
+    return tracker
+
+
+def test_the_observation_holds_self_state_plan_and_a_heading_aligned_height_map():
+    tracker = _ramp_tracker()
+    teacher = tracker.observe()
+    obs = student_observation(tracker)
+    assert obs.shape == (2, OBS_SIZE) and np.isfinite(obs).all()
+    np.testing.assert_allclose(obs[:, :SELF_SIZE], teacher[:, :SELF_SIZE])
+    points, heights = trajectory_observation(tracker)
+    np.testing.assert_allclose(obs[:, SELF_SIZE + 11:SELF_SIZE + 31], points.reshape(2, -1), atol=1e-5)
+    np.testing.assert_allclose(obs[:, SELF_SIZE + 31:SELF_SIZE + 41], heights, atol=1e-5)
+    # On a plane rising along +x, a cell's height is the slope times its world x offset from the pelvis.
+    pos, quat = tracker.state()[:2]
+    from trace_pace_addon.pace.env import heading_of_root
+    heading = heading_of_root(quat)
+    world_dx = np.cos(heading)[:, None] * GRID_POINTS[:, 0] - np.sin(heading)[:, None] * GRID_POINTS[:, 1]
+    np.testing.assert_allclose(height_map(tracker), SLOPE * world_dx, atol=1e-6)
+    np.testing.assert_allclose(obs[:, -len(GRID_POINTS):], SLOPE * world_dx, atol=1e-5)
+
+
+def test_the_teachers_labels_replayed_as_targets_drive_the_bodies_as_the_teacher_does():
+    teacher, _ = load_tracker(None)
+    a, b = _ramp_tracker(), _ramp_tracker()
+    for _ in range(5):
+        with torch.no_grad():
+            action = teacher.act(torch.from_numpy(a.observe()), deterministic=True).numpy()
+        residual = residual_actions(b, teacher_targets(b, teacher, b.observe()))
+        with torch.no_grad():  # b's own teacher action: the labels are exactly its residual, as PD targets
+            own = teacher.act(torch.from_numpy(b.observe()), deterministic=True).numpy()
+        np.testing.assert_allclose(residual, np.clip(own, -4, 4), atol=1e-5)
+        a.advance(action)
+        b.advance(residual)
+    # MuJoCo's iterative contact solver turns float rounding into ~1e-4 rad; a wrong label would be far off.
+    np.testing.assert_allclose(a.state()[2], b.state()[2], atol=1e-2)
+
+
+def test_a_tiny_distillation_runs_checkpoints_resumes_and_learns(tmp_path):
+    config = StudentConfig(workers=1, envs_per_worker=2, clips_per_body=1, terrain_tiles=0, steps_per_epoch=8,
+                           teacher_epochs=3, buffer=1000, updates_per_epoch=30, batch=64, hidden=[64, 64],
+                           total_samples=2 * 8 * 4)
+    first = distil(config, tmp_path)
+    assert first["epoch"] == 4 and first["beta"] == 0.0 and first["student_share"] == 1.0
+    rows = list(csv.DictReader((tmp_path / "progress.csv").open()))
+    assert [r["epoch"] for r in rows] == ["1", "2", "3", "4"]
+    assert float(rows[0]["beta"]) == 1.0 and float(rows[0]["student_share"]) == 0.0
+    assert float(rows[-1]["loss"]) < 0.5 * float(rows[0]["loss"])
+    student, meta = load_student(tmp_path / "student.pt")
+    assert meta["samples"] == 64 and json.loads(meta["train_config"])["hidden"] == [64, 64]
+    with torch.no_grad():
+        assert student(torch.zeros(3, OBS_SIZE)).shape == (3, 69)
+    more = distil(StudentConfig(**{**config.__dict__, "total_samples": 2 * 8 * 6}), tmp_path)
+    assert more["epoch"] == 6 and more["samples"] == 96
+
+
+def test_a_damaged_student_file_is_reported_by_name(tmp_path):
+    bad = tmp_path / "student.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(Exception, match="physics student .*student.pt"):
+        load_student(bad)

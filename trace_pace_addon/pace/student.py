@@ -1,0 +1,318 @@
+"""The PACER-observation student: a controller that sees the plan and the terrain, not the kinematic reference.
+
+Step 3 of the CPU route in reference/PACER.md. The tracker (the teacher, `train.py`) plays a motion-matched
+reference; the student gets PACER's own observation and is distilled from the teacher with DAgger-style
+supervised updates, as PHC / PULSE do (far fewer samples than RL from scratch):
+
+    python -m trace_pace_addon train pace-student --config configs/pace_student.json --run runs/pace_student
+
+Observation (`student_observation`): the tracker's self state (pelvis height, rotation, velocities, hinge
+angles and velocities, key bodies; heading frame), body shape and assist level; PACER's trajectory (the
+plan's next 10 points 0.5 s apart in the heading frame, with their terrain height: `value.trajectory_observation`);
+and a GRID x GRID height map over GRID_EXTENT metres, centred on the pelvis and heading-aligned, of the
+terrain relative to the ground under the body. Action: the 69 PD targets in radians.
+
+Each epoch the bodies are driven by the student, or, with probability `beta` (1 at the start, down to 0
+over `teacher_epochs`), by the teacher; the teacher labels every visited state with its PD targets, and
+the student regresses them over a buffer of the most recent `buffer` labelled states. The run checkpoints
+and resumes like the tracker's, and exports RUN/student.pt.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from .env import ACTION_SCALE, EnvConfig, Tracker, TrackingEnv, heading_of_root
+from .humanoid import NUM_HINGES
+from .policy import RunningNorm, mlp
+from .value import POINTS, trajectory_observation
+
+SELF_SIZE = 1 + 6 + 6 + 2 * NUM_HINGES + 15  # the self-state block that starts Tracker.observe
+SHAPE_AND_ASSIST = 11  # the block that ends it
+GRID, GRID_EXTENT = 16, 3.2  # height map cells a side, metres a side
+HEIGHT_CLIP = 1.0  # m: terrain further above or below the body's ground reads as this
+OBS_SIZE = SELF_SIZE + SHAPE_AND_ASSIST + 3 * POINTS + GRID * GRID
+_CELLS = (np.arange(GRID) + 0.5) / GRID * GRID_EXTENT - GRID_EXTENT / 2
+GRID_POINTS = np.stack(np.meshgrid(_CELLS, _CELLS, indexing="ij"), -1).reshape(-1, 2)  # heading frame, x forward
+
+
+def height_map(tracker: Tracker) -> np.ndarray:
+    """(N, GRID * GRID) terrain heights around each pelvis, relative to the ground under it."""
+    pos, quat = tracker.state()[:2]
+    heading = heading_of_root(quat)
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    gx, gy = GRID_POINTS[None, :, 0], GRID_POINTS[None, :, 1]
+    world = pos[:, None, :2] + np.stack([c * gx - s * gy, s * gx + c * gy], -1)
+    hf = tracker.world.heightfield
+    rel = hf.height_at(world.reshape(-1, 2)).reshape(len(pos), -1) - hf.height_at(pos[:, :2])[:, None]
+    return np.clip(rel, -HEIGHT_CLIP, HEIGHT_CLIP)
+
+
+def student_observation(tracker: Tracker, teacher_obs: np.ndarray | None = None) -> np.ndarray:
+    """(N, OBS_SIZE) PACER's observation; `teacher_obs` (Tracker.observe) when already computed."""
+    teacher_obs = tracker.observe() if teacher_obs is None else teacher_obs
+    points, heights = trajectory_observation(tracker)
+    return np.concatenate([teacher_obs[:, :SELF_SIZE], teacher_obs[:, -SHAPE_AND_ASSIST:],
+                           points.reshape(len(points), -1), heights, height_map(tracker)], axis=1).astype(np.float32)
+
+
+class Student(nn.Module):
+    """Observation -> PD targets (radians), with a running observation normaliser."""
+
+    def __init__(self, obs_size: int = OBS_SIZE, act_size: int = NUM_HINGES, hidden=(512, 256)):
+        super().__init__()
+        self.obs_size, self.act_size, self.hidden = obs_size, act_size, tuple(hidden)
+        self.norm = RunningNorm(obs_size)
+        self.net = mlp([obs_size, *hidden, act_size])
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.norm(obs))
+
+    def config(self) -> dict:
+        return {"obs_size": self.obs_size, "act_size": self.act_size, "hidden": list(self.hidden)}
+
+
+def residual_actions(tracker: Tracker, targets: np.ndarray) -> np.ndarray:
+    """PD targets as the tracker's residual actions (what `Tracker.advance` takes)."""
+    return (targets - tracker.reference_targets()) / ACTION_SCALE
+
+
+def teacher_targets(tracker: Tracker, teacher, teacher_obs: np.ndarray) -> np.ndarray:
+    """The teacher's PD targets: the next reference pose plus its residual (clipped as `advance` does)."""
+    with torch.no_grad():
+        action = teacher.act(torch.from_numpy(teacher_obs), deterministic=True).numpy()
+    return tracker.reference_targets() + ACTION_SCALE * np.clip(action, -4.0, 4.0)
+
+
+@dataclass
+class StudentConfig:
+    teacher: str = "assets/pace/tracker.pt"
+    workers: int = 2
+    envs_per_worker: int = 32
+    clips_per_body: int = 8
+    max_speed: float = 2.0
+    terrain_tiles: int = 6
+    refresh_clips_every: int = 100  # epochs
+    steps_per_epoch: int = 32
+    teacher_epochs: int = 200  # beta falls from 1 to 0 over these epochs
+    buffer: int = 200_000  # labelled states kept (the most recent)
+    updates_per_epoch: int = 8
+    batch: int = 2048
+    learning_rate: float = 3e-4
+    hidden: list = field(default_factory=lambda: [512, 256])
+    total_samples: int = 20_000_000
+    checkpoint_minutes: float = 5.0
+    seed: int = 0
+
+    @classmethod
+    def load(cls, path) -> "StudentConfig":
+        data = json.loads(Path(path).read_text())
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"{path}: unknown field(s) {', '.join(sorted(unknown))}")
+        return cls(**data)
+
+
+def _teacher(path):
+    from .follow import load_tracker
+    from .train import assist_cap_scales
+    policy, meta = load_tracker(path)
+    return policy, float(meta.get("run_assist", meta.get("assist", 0.0))), assist_cap_scales(meta)
+
+
+def _worker(conn, env_config: EnvConfig, teacher_path: str) -> None:
+    """A TrackingEnv whose states the teacher labels here, next to the physics (one message per step)."""
+    torch.set_num_threads(1)
+    teacher, assist, _ = _teacher(teacher_path)
+    env = TrackingEnv(env_config)
+    env.assist = assist
+
+    def labelled():
+        obs = env.observe()
+        return student_observation(env, obs), teacher_targets(env, teacher, obs).astype(np.float32)
+
+    while True:
+        command, payload = conn.recv()
+        if command == "reset":
+            env.reset()
+            conn.send(labelled())
+        elif command == "step":
+            _, _, term, _, info = env.step(residual_actions(env, payload))
+            conn.send((*labelled(), term, info["assist_force"]))
+        elif command == "refresh":
+            env.refresh_clips()
+            env.reset()
+            conn.send(labelled())
+        elif command == "close":
+            conn.close()
+            return
+
+
+class _Pool:
+    def __init__(self, config: StudentConfig, cap_scales: bool, seed: int):
+        ctx = mp.get_context("spawn")
+        self.conns, self.procs = [], []
+        for w in range(config.workers):
+            parent, child = ctx.Pipe()
+            env_config = EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
+                                   max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
+                                   assist_cap_scales=cap_scales, seed=seed * 1000 + w)
+            proc = ctx.Process(target=_worker, args=(child, env_config, config.teacher), daemon=True)
+            proc.start()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    def _all(self, command, payloads=None):
+        for i, c in enumerate(self.conns):
+            c.send((command, None if payloads is None else payloads[i]))
+        parts = [c.recv() for c in self.conns]
+        return [np.concatenate([p[i] for p in parts]) for i in range(len(parts[0]))]
+
+    def reset(self):
+        return self._all("reset")
+
+    def refresh(self):
+        return self._all("refresh")
+
+    def step(self, targets: np.ndarray):
+        return self._all("step", np.split(targets, len(self.conns)))
+
+    def close(self) -> None:
+        for c in self.conns:
+            c.send(("close", None))
+        for p in self.procs:
+            p.join(timeout=5)
+
+
+LOG_COLUMNS = ["epoch", "samples", "hours", "beta", "loss", "falls_per_10s", "student_share", "assist_force_mean"]
+
+
+def distil(config: StudentConfig, run_dir: Path, hours: float | None = None) -> dict:
+    """Run (or resume) the distillation in `run_dir`; returns the last epoch's log row."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    student = Student(hidden=config.hidden)
+    optimizer = torch.optim.Adam(student.parameters(), lr=config.learning_rate)
+    state = {"epoch": 0, "samples": 0, "seconds": 0.0, "restarts": 0}
+    checkpoint = run_dir / "checkpoint.pt"
+    if checkpoint.exists():
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        student.load_state_dict(saved["model"])
+        optimizer.load_state_dict(saved["optimizer"])
+        state = saved["state"]
+        state["restarts"] += 1
+        rng = np.random.default_rng([config.seed, state["restarts"]])
+        print(f"resumed from {checkpoint}: epoch {state['epoch']}, {state['samples']:,} samples", flush=True)
+    _, assist, cap_scales = _teacher(config.teacher)
+    (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
+    pool = _Pool(config, cap_scales, seed=config.seed + 7919 * state["restarts"])
+    obs, labels = pool.reset()
+    new_log = not (run_dir / "progress.csv").exists()
+    log_file = (run_dir / "progress.csv").open("a", newline="")
+    log = csv.writer(log_file)
+    if new_log:
+        log.writerow(LOG_COLUMNS)
+    buf_obs = torch.zeros((0, OBS_SIZE))
+    buf_lab = torch.zeros((0, NUM_HINGES))
+    started = last_save = time.time()
+    base_seconds = state["seconds"]
+    row: dict = {}
+    try:
+        while state["samples"] < config.total_samples:
+            if hours is not None and time.time() - started > hours * 3600:
+                break
+            beta = max(0.0, 1.0 - state["epoch"] / max(config.teacher_epochs, 1))
+            falls, forces, driven, seen_obs, seen_lab = 0, [], 0, [], []
+            for _ in range(config.steps_per_epoch):
+                with torch.no_grad():
+                    mine = student(torch.from_numpy(obs)).numpy()
+                by_student = rng.random(len(obs)) >= beta
+                driven += int(by_student.sum())
+                seen_obs.append(obs)
+                seen_lab.append(labels)
+                obs, labels, term, force = pool.step(np.where(by_student[:, None], mine, labels))
+                falls += int(term.sum())
+                forces.append(force)
+            new_obs = torch.from_numpy(np.concatenate(seen_obs))
+            student.norm.update(new_obs)
+            buf_obs = torch.cat([buf_obs, new_obs])[-config.buffer:]
+            buf_lab = torch.cat([buf_lab, torch.from_numpy(np.concatenate(seen_lab))])[-config.buffer:]
+            losses = []
+            for _ in range(config.updates_per_epoch):
+                rows = torch.randint(len(buf_obs), (config.batch,))
+                loss = ((student(buf_obs[rows]) - buf_lab[rows]) ** 2).mean()
+                optimizer.zero_grad()
+                loss.backward()
+                optimizer.step()
+                losses.append(loss.item())
+            samples = len(new_obs)
+            state["epoch"] += 1
+            state["samples"] += samples
+            state["seconds"] = base_seconds + time.time() - started
+            row = {"epoch": state["epoch"], "samples": state["samples"], "hours": round(state["seconds"] / 3600, 4),
+                   "beta": round(beta, 3), "loss": round(float(np.mean(losses)), 5),
+                   "falls_per_10s": round(falls / samples * 300.0, 3), "student_share": round(driven / samples, 3),
+                   "assist_force_mean": round(float(np.concatenate(forces).mean()), 1)}
+            log.writerow([row[c] for c in LOG_COLUMNS])
+            log_file.flush()
+            if state["epoch"] % 10 == 0:
+                print(" ".join(f"{k} {v}" for k, v in row.items()), flush=True)
+            if state["epoch"] % config.refresh_clips_every == 0:
+                obs, labels = pool.refresh()
+            if time.time() - last_save > config.checkpoint_minutes * 60:
+                _save(student, optimizer, state, config, assist, run_dir)
+                last_save = time.time()
+    finally:
+        _save(student, optimizer, state, config, assist, run_dir)
+        log_file.close()
+        pool.close()
+    return row
+
+
+def _save(student, optimizer, state, config, assist, run_dir: Path) -> None:
+    tmp = run_dir / "checkpoint.pt.part"
+    torch.save({"model": student.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, tmp)
+    tmp.replace(run_dir / "checkpoint.pt")
+    tmp = run_dir / "student.pt.part"
+    torch.save({"model": student.state_dict(), "student": student.config(), "assist": assist,
+                "samples": int(state["samples"]), "hours": round(state["seconds"] / 3600, 3),
+                "train_config": json.dumps(asdict(config))}, tmp)
+    tmp.replace(run_dir / "student.pt")
+
+
+def load_student(path) -> tuple[Student, dict]:
+    from ..errors import UNREADABLE, unreadable_asset
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+        student = Student(**{k: v for k, v in data["student"].items()})
+        student.load_state_dict(data["model"])
+    except UNREADABLE as e:
+        raise unreadable_asset("physics student", path, e, "train one with `train pace-student`") from None
+    student.eval()
+    return student, data
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trace_pace_addon train pace-student",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", required=True, help="JSON config (configs/pace_student.json)")
+    p.add_argument("--run", required=True, help="run folder: checkpoint, progress.csv, student.pt (resumed)")
+    p.add_argument("--hours", type=float, default=None, help="stop after this many hours of wall time")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    print(json.dumps(distil(StudentConfig.load(args.config), Path(args.run), args.hours)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
