@@ -147,3 +147,28 @@ def test_the_worker_flag_reaches_the_follower(recording, tmp_path):
     recording.clear()
     worker.run(worker.build_parser().parse_args(base + ["--speed-cap", "0"]), Progress())
     assert max(recording) > 3.0
+
+
+def test_the_open_loop_follows_its_plans_retimed(monkeypatch):
+    import trace_pace_addon.pace.follow as follow
+    from trace_pace_addon.result import CrowdResult
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_follow_plans(positions, headings, dt, *args, **kwargs):
+        seen["speeds"] = step_speeds(positions[:, 1:], positions[:, 0], dt)
+        raise Stop
+
+    monkeypatch.setattr(follow, "follow_plans", fake_follow_plans)
+    scene = fast_scene()
+    t = np.arange(61) * DT
+    path = np.stack([np.stack([3.5 * t, 0 * t], -1), np.stack([1.2 * t, 3 + 0 * t], -1)])
+    result = CrowdResult(scene.agent_ids, DT, path, np.zeros((2, 61)))
+    with pytest.raises(Stop):
+        pipeline.animate(scene, result, "physics")
+    assert seen["speeds"].max() <= 2.0 + 1e-4 and np.allclose(seen["speeds"][1], 1.2)
+    assert float(result.extras["speed_cap"]) == 2.0
+    assert result.extras["speed_cap_planned_top"][0, 0] == pytest.approx(3.5, abs=1e-3)
+    assert result.extras["speed_cap_behind"][0, 0] == pytest.approx(1.5 * 6.0, abs=1e-3)  # 21 m planned, 12 m walked
