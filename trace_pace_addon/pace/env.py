@@ -21,6 +21,7 @@ import numpy as np
 from ..motion.body import BodyShape
 from ..motion.skeleton import JOINT_NAMES, quat_conj, quat_mul, quat_rotate, quat_to_axis_angle, quat_to_matrix
 from ..motion.database import heading_of
+from .amp import pose_features
 from .humanoid import NUM_HINGES, SUBSTEPS, pelvis_quaternion
 from .reference import ReferenceBank, make_bank, random_shapes
 from .terrains import TILE, training_terrain
@@ -69,6 +70,7 @@ class EnvConfig:
     max_speed: float = 2.0
     terrain_tiles: int = 0  # 0: flat ground; else a terrains.training_terrain of this many tiles a side
     assist_cap_scales: bool = False  # the assist's force cap shrinks with its level (Tracker)
+    style_features: bool = False  # step() reports each body's AMP frame features (amp.py)
     seed: int = 0
 
 
@@ -239,11 +241,19 @@ class TrackingEnv(Tracker):
         terminated = fell | far
         truncated = ~terminated & ((self.frame >= self.bank.frames - 1) | (self.age >= MAX_EPISODE))
         info = {"assist_force": self.last_assist_force.copy(), "fell": fell, "far": far}
+        if self.config.style_features:  # the frame this step ended in, before any reset replaces it
+            info["style_frame"] = self.pose_features()
         done = terminated | truncated
         if done.any():
             info["final_obs"] = self.observe()[done]
             self._reset_envs(np.flatnonzero(done))
+            if self.config.style_features:
+                info["style_restart"] = self.pose_features()[done]
         return self.observe(), reward.astype(np.float32), terminated, truncated, info
+
+    def pose_features(self) -> np.ndarray:
+        _, quat, hinges = self.state()[:3]
+        return pose_features(quat, hinges)
 
     def _reward(self, fell):
         """DeepMimic-style tracking terms, minus the assist used (as a fraction of body weight).

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from .env import ACTION_SCALE, EnvConfig, TrackingEnv
+from .amp import StyleReward
 from .mirror import mirror_act, mirror_obs
 from .policy import ActorCritic
 
@@ -51,6 +52,9 @@ class TrainConfig:
     # PACER's symmetry loss, 50 * mean((mirror(pi(o)) - pi(mirror(o)))^2) with actions of pi rad per unit,
     # is ~5 per rad^2 of mismatch; our actions are 0.3 rad per unit (env.ACTION_SCALE), so 0.5 matches it.
     symmetry_weight: float = 0.0
+    # PACER's AMP style reward (amp.py), added to the tracking reward with this weight; 0 = off. Its reward
+    # is ~1.4 where the discriminator cannot tell (D = 0.5), against ~0.6 per step of tracking reward.
+    style_weight: float = 0.0
     hidden: list = field(default_factory=lambda: [512, 256])
     init_log_std: float = -1.0
     # Assist curriculum: falls per 10 s of simulated time (an EMA over epochs) decide the direction.
@@ -92,6 +96,8 @@ def _worker(conn, env_config: EnvConfig) -> None:
         elif command == "refresh":
             env.refresh_clips()
             conn.send(True)
+        elif command == "pose_features":
+            conn.send(env.pose_features())
         elif command == "close":
             conn.close()
             return
@@ -107,7 +113,8 @@ class WorkerPool:
             parent, child = ctx.Pipe()
             env_config = EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
                                    max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
-                                   assist_cap_scales=config.assist_cap_scales, seed=seed * 1000 + w)
+                                   assist_cap_scales=config.assist_cap_scales,
+                                   style_features=config.style_weight > 0, seed=seed * 1000 + w)
             proc = ctx.Process(target=_worker, args=(child, env_config), daemon=True)
             proc.start()
             self.conns.append(parent)
@@ -126,7 +133,15 @@ class WorkerPool:
         obs, reward, term, trunc = (np.concatenate([p[i] for p in parts]) for i in range(4))
         final = [p[4].get("final_obs", np.zeros((0, obs.shape[1]), np.float32)) for p in parts]
         assist = np.concatenate([p[4]["assist_force"] for p in parts])
-        return obs, reward, term, trunc, np.concatenate(final), assist
+        style = None
+        if "style_frame" in parts[0][4]:  # each body's new frame, and the first frames of restarted ones
+            style = (np.concatenate([p[4]["style_frame"] for p in parts]),
+                     np.concatenate([p[4].get("style_restart", np.zeros((0, p[4]["style_frame"].shape[1]),
+                                                                          np.float32)) for p in parts]))
+        return obs, reward, term, trunc, np.concatenate(final), assist, style
+
+    def pose_features(self) -> np.ndarray:
+        return np.concatenate(self._all("pose_features"))
 
     def set_assist(self, value: float) -> None:
         for c in self.conns:
@@ -240,11 +255,18 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
     optimizer = torch.optim.Adam(policy.parameters(), lr=config.learning_rate)
     state = {"epoch": 0, "samples": 0, "seconds": 0.0, "assist": config.assist_start, "fall_rate": 10.0,
              "restarts": 0}
+    num_envs = config.workers * config.envs_per_worker
+    style = None
+    if config.style_weight > 0:
+        from .style import mocap_windows
+        style = StyleReward(mocap_windows(), num_envs)
     checkpoint = run_dir / "checkpoint.pt"
     if checkpoint.exists():
         saved = torch.load(checkpoint, map_location="cpu", weights_only=True)
         policy.load_state_dict(saved["model"])
         optimizer.load_state_dict(saved["optimizer"])
+        if style is not None and "style" in saved:  # else the discriminator starts afresh (style just turned on)
+            style.load_state_dict(saved["style"])
         state = saved["state"]
         state["restarts"] += 1
         print(f"resumed from {checkpoint}: epoch {state['epoch']}, {state['samples']:,} samples, "
@@ -261,7 +283,8 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
     pool = WorkerPool(config, seed=config.seed + 7919 * state["restarts"])
     pool.set_assist(state["assist"])
     obs = torch.from_numpy(pool.reset())
-    num_envs = config.workers * config.envs_per_worker
+    if style is not None:
+        style.restart(pool.pose_features(), np.arange(num_envs))
     log_file = _open_log(run_dir / "progress.csv")
     log = csv.writer(log_file)
     started = time.time()
@@ -274,14 +297,19 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
             epoch_start = time.time()
             buf_obs, buf_act, buf_logp, buf_rew, buf_done, buf_val = [], [], [], [], [], []
             falls = 0
-            forces = []
+            forces, style_rewards = [], []
             for _ in range(config.steps_per_epoch):
                 with torch.no_grad():
                     dist = policy.distribution(obs)
                     action = dist.sample()
                     buf_logp.append(dist.log_prob(action).sum(-1))
                     buf_val.append(policy.value(obs))
-                next_obs, reward, term, trunc, final_obs, assist_force = pool.step(action.numpy())
+                next_obs, reward, term, trunc, final_obs, assist_force, frames = pool.step(action.numpy())
+                if style is not None:
+                    r_style = style.step(frames[0])
+                    style.restart(frames[1], np.flatnonzero(term | trunc))
+                    style_rewards.append(r_style)
+                    reward = reward + np.float32(config.style_weight) * r_style.astype(np.float32)
                 reward = torch.from_numpy(reward)
                 if trunc.any():  # a time limit is not a failure: bootstrap from where the episode was cut
                     done_rows = np.flatnonzero(term | trunc)
@@ -306,6 +334,7 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
             stats = ppo_update(policy, optimizer, (all_obs, flat(torch.stack(buf_act)), flat(torch.stack(buf_logp)),
                                                    flat(adv), flat(returns)), config)
             policy.norm.update(all_obs)
+            judged = style.update()["policy_judged_mocap"] if style is not None else float("nan")
 
             samples = config.steps_per_epoch * num_envs
             state["epoch"] += 1
@@ -323,7 +352,8 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
                           round(float(torch.stack(buf_rew).mean()), 4), round(fall_rate, 3), round(state["assist"], 3),
                           round(float(forces.mean()), 1), round(float(forces.max()), 1), round(stats["kl"], 5),
                           f"{stats['lr']:.2e}", round(stats["value_loss"], 4),
-                          round(samples / (time.time() - epoch_start)), round(stats["symmetry"], 5)])
+                          round(samples / (time.time() - epoch_start)), round(stats["symmetry"], 5),
+                          round(float(np.mean(style_rewards)), 4) if style_rewards else "", round(judged, 3)])
             log_file.flush()
             if state["epoch"] % 10 == 0:
                 print(f"epoch {state['epoch']} samples {state['samples']:,} reward {torch.stack(buf_rew).mean():.3f} "
@@ -332,17 +362,19 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
             if state["epoch"] % config.refresh_clips_every == 0:
                 pool.refresh()
                 obs = torch.from_numpy(pool.reset())
+                if style is not None:
+                    style.restart(pool.pose_features(), np.arange(num_envs))
             if time.time() - last_save > config.checkpoint_minutes * 60:
-                _save(policy, optimizer, state, config, run_dir)
+                _save(policy, optimizer, state, config, run_dir, style)
                 last_save = time.time()
     finally:
-        _save(policy, optimizer, state, config, run_dir)
+        _save(policy, optimizer, state, config, run_dir, style)
         log_file.close()
         pool.close()
 
 
 LOG_COLUMNS = ["epoch", "samples", "hours", "reward", "falls_per_10s", "assist", "assist_force_mean", "assist_force_max",
-               "kl", "lr", "value_loss", "samples_per_s", "symmetry"]
+               "kl", "lr", "value_loss", "samples_per_s", "symmetry", "style_reward", "policy_judged_mocap"]
 
 
 def _open_log(path: Path):
@@ -364,9 +396,12 @@ def _open_log(path: Path):
     return log_file
 
 
-def _save(policy, optimizer, state, config, run_dir: Path) -> None:
+def _save(policy, optimizer, state, config, run_dir: Path, style: StyleReward | None = None) -> None:
     tmp = run_dir / "checkpoint.pt.part"
-    torch.save({"model": policy.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, tmp)
+    saved = {"model": policy.state_dict(), "optimizer": optimizer.state_dict(), "state": state}
+    if style is not None:
+        saved["style"] = style.state_dict()
+    torch.save(saved, tmp)
     tmp.replace(run_dir / "checkpoint.pt")
     export_policy(policy, run_dir / "policy.pt", {
         "env": {"action_scale": ACTION_SCALE},
