@@ -53,3 +53,37 @@ def test_the_judge_scores_the_kept_frames_as_their_own_motion():
     cut = judge.reward({"joint_quaternions": q}, [40, 20])
     expected = style.score(judge.disc, style.motion_windows([q[0], q[1, :20]], stride=2))["reward"]
     assert cut == expected > judge.reward({"joint_quaternions": q})  # the noise scored no longer
+
+
+def test_eval_follows_the_plans_retimed_to_the_speed_cap(monkeypatch):
+    import pytest
+    from trace_pace_addon.evaluation import cli
+    from trace_pace_addon.speed_cap import step_speeds
+
+    class Stop(Exception):
+        pass
+
+    t = np.arange(21) * 0.1
+    fast = np.stack([3.0 * t, 0 * t], -1)[None]  # one agent asked to run 3 m/s
+    seen = []
+
+    def follow(pos, head, dt, *args, **kwargs):
+        seen.append(step_speeds(pos[:, 1:], pos[:, 0], dt).max())
+        raise Stop
+
+    monkeypatch.setattr(pacer, "plans_for", lambda *args: (fast, np.zeros((1, 21))))
+    monkeypatch.setattr(pacer, "follow_plans", follow)
+    for cap, top in ((1.5, 1.5), (0.0, 3.0), (None, 2.0)):  # None: the bundled tracker's training speed
+        options = pacer.PacerEvalOptions(agents=3, seconds=2.0, scenes=1, settings=("crowd",), plans=("orca",),
+                                         speed_cap=cap)
+        with pytest.raises(Stop):
+            pacer.run(options, progress=lambda _: None)
+        assert seen[-1] == pytest.approx(top, abs=1e-6)
+    with pytest.raises(ValueError, match="speed_cap: 30 m/s"):
+        pacer.PacerEvalOptions(speed_cap=30).check()
+    # the command line's --speed-cap reaches the options
+    got = {}
+    monkeypatch.setattr(pacer, "run", lambda options: got.setdefault("cap", options.speed_cap) and [])
+    monkeypatch.setattr(pacer, "table", lambda *args: "")
+    cli.eval_physics(["--speed-cap", "1.7", "--settings", "crowd", "--plans", "orca"])
+    assert got["cap"] == 1.7
