@@ -86,3 +86,27 @@ def test_a_damaged_student_file_is_reported_by_name(tmp_path):
     bad.write_bytes(b"not a torch file")
     with pytest.raises(Exception, match="physics student .*student.pt"):
         load_student(bad)
+
+
+def test_a_student_file_drives_the_physics_follower_from_the_plan(tmp_path):
+    from trace_pace_addon.pace.follow import PhysicsSim, load_controller
+    from trace_pace_addon.pace.student import Student, StudentControl, _save
+    torch.manual_seed(0)
+    student = Student(hidden=(32, 32))
+    config = StudentConfig(hidden=[32, 32])
+    _save(student, torch.optim.Adam(student.parameters()), {"epoch": 0, "samples": 0, "seconds": 0.0}, config,
+          {"assist": 0.5, "assist_cap_scales": True}, tmp_path)
+    controller, meta = load_controller(tmp_path / "student.pt")
+    assert isinstance(controller, StudentControl) and meta["assist"] == 0.5
+    shapes = [BodyShape(), BodyShape(height=1.6)]
+    sim = PhysicsSim(shapes, policy_path=tmp_path / "student.pt")
+    assert sim.assist == 0.5 and sim.cap_scales
+    t = np.arange(61) * 0.1  # 6 s walking +x at 1 m/s, the second agent 3 m to the side
+    plans = np.stack([np.stack([t, np.full_like(t, y)], -1) for y in (0.0, 3.0)])
+    sim.set_reference(sim.reference_for(plans, np.zeros((2, 61)), 0.1), plans, 0.1)
+    points, _ = trajectory_observation(sim.tracker)
+    np.testing.assert_allclose(np.linalg.norm(points, axis=-1), np.tile(0.5 * np.arange(1, 11), (2, 1)), atol=0.15)
+    tr = sim.tracker
+    expected = tr.reference_targets() + 0.3 * np.clip(StudentControl(load_student(tmp_path / "student.pt")[0])(tr), -4, 4)
+    sim.run(1)
+    np.testing.assert_allclose(sim.world.data.ctrl[sim.world.actuators], expected, atol=1e-5)

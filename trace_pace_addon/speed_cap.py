@@ -36,8 +36,8 @@ def trained_max_speed(meta: dict) -> float:
 
 def tracker_speed_cap(policy: Optional[str] = None) -> float:
     """The cap for the tracker at `policy` (None: the bundled one): its trained top speed."""
-    from .pace.follow import load_tracker
-    return trained_max_speed(load_tracker(policy)[1])
+    from .pace.follow import load_controller
+    return trained_max_speed(load_controller(policy)[1])
 
 
 def check_cap(cap: float) -> float:

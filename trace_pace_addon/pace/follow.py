@@ -37,7 +37,7 @@ from ..progress import Progress, ensure
 from ..terrain import Heightfield
 from .env import Tracker, heading_of_root
 from .humanoid import CONTROL_HZ, hinge_quaternions, pelvis_quaternion
-from .reference import bank_from_motion
+from .reference import PLAN_DT, bank_from_motion
 from .train import assist_cap_scales, load_policy
 from .world import Obstacle3D, build_world
 
@@ -47,14 +47,51 @@ EVENT_KINDS = ("fell", "lost", "hit_obstacle", "hit_agent")
 BLEND = 0.3  # seconds over which a new plan's reference takes over from the previous one
 
 
-def load_tracker(path: Optional[str | Path] = None):
+def _checked(path: Optional[str | Path]) -> Path:
     path = Path(path) if path else DEFAULT_POLICY
     if not path.is_file():
         raise FileNotFoundError(f"physics policy not found: {path} (train one with `python -m trace_pace_addon "
                                 f"train pace --config configs/pace_tracker.json --run runs/pace_tracker`)")
     from ..assets_check import verify_asset
     verify_asset(path)
-    return load_policy(path)
+    return path
+
+
+def load_tracker(path: Optional[str | Path] = None):
+    """The tracking policy (the bundled one by default) and its file's metadata."""
+    return load_policy(_checked(path))
+
+
+class TrackerControl:
+    """The tracking policy as a controller: residual actions from the tracker's observation."""
+
+    def __init__(self, policy):
+        self.policy = policy
+
+    def __call__(self, tracker: Tracker) -> np.ndarray:
+        with torch.no_grad():
+            return self.policy.act(torch.from_numpy(tracker.observe()), deterministic=True).numpy()
+
+
+def load_controller(path: Optional[str | Path] = None):
+    """The controller in a policy file, the tracker's or a PACER-observation student's (student.py), and
+    the file's metadata. Either one drives the bodies through `Tracker.advance`."""
+    from .student import StudentControl, is_student_file, load_student
+    path = _checked(path)
+    if is_student_file(path):
+        student, meta = load_student(path)
+        return StudentControl(student), meta
+    policy, meta = load_policy(path)
+    return TrackerControl(policy), meta
+
+
+def _at_plan_rate(positions: np.ndarray, dt: float) -> np.ndarray:
+    """(N, T, 2) plan positions every `dt` seconds -> every PLAN_DT seconds (the reference bank's rate)."""
+    if abs(dt - PLAN_DT) < 1e-9:
+        return positions
+    t = np.arange(positions.shape[1]) * dt
+    new_t = np.arange(0.0, t[-1] + 1e-9, PLAN_DT)
+    return np.stack([np.stack([np.interp(new_t, t, p[:, k]) for k in range(2)], -1) for p in positions])
 
 
 def _blend_motion(old: dict, new: dict, frames: int) -> dict:
@@ -83,7 +120,7 @@ class PhysicsSim:
 
     def __init__(self, shapes: Sequence[BodyShape], heightfield: Optional[Heightfield] = None,
                  obstacles: Sequence[Obstacle3D] = (), policy_path=None, seed: int = 0):
-        self.policy, meta = load_tracker(policy_path)
+        self.controller, meta = load_controller(policy_path)
         self.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
         self.cap_scales = assist_cap_scales(meta)
         self.shapes = list(shapes)
@@ -107,13 +144,14 @@ class PhysicsSim:
         return animate(plan_positions, plan_headings, plan_dt, self.shapes, height_at=self.heightfield.height_at,
                        fps=CONTROL_HZ, seed=self.seed + int(round(self.time * CONTROL_HZ)), progress=progress)
 
-    def set_reference(self, motion: dict) -> None:
-        """Track `motion` from now on: the first call places the bodies on it, later calls blend it in."""
+    def set_reference(self, motion: dict, plan_positions: np.ndarray, plan_dt: float) -> None:
+        """Track `motion` from now on: the first call places the bodies on it, later calls blend it in.
+        The plan it was made from (starting now) is what a student controller observes."""
         n = len(self.shapes)
         first = self.tracker is None
         if not first and self.reference:
             motion = _blend_motion(self.reference, motion, int(round(BLEND * CONTROL_HZ)))
-        bank = bank_from_motion(motion, np.arange(n), np.zeros((n, 1, 2)))
+        bank = bank_from_motion(motion, np.arange(n), _at_plan_rate(plan_positions, plan_dt))
         self.tracker = Tracker(self.world, bank, self.shapes, assist=self.assist, cap_scales=self.cap_scales)
         self.tracker.clip[:] = np.arange(n)
         self.reference = motion
@@ -136,9 +174,7 @@ class PhysicsSim:
         root_q, feet = np.zeros((n, frames + 1, 4)), np.zeros((n, frames + 1, 4), bool)
         root[:, 0], quats[:, 0], root_q[:, 0] = self.pose()
         for f in range(1, frames + 1):
-            with torch.no_grad():
-                action = self.policy.act(torch.from_numpy(tr.observe()), deterministic=True).numpy()
-            tr.advance(action)
+            tr.advance(self.controller(tr))
             root[:, f], quats[:, f], root_q[:, f] = self.pose()
             self.time += 1.0 / CONTROL_HZ
             self._account(tr, root[:, f])
@@ -209,7 +245,7 @@ def follow_plans(plan_positions: np.ndarray, plan_headings: np.ndarray, plan_dt:
     clock.append(time.perf_counter())
     progress.report(0.0, "kinematic reference")
     reference = sim.reference_for(plan_positions, plan_headings, plan_dt, progress.sub(0.0, 0.15))
-    sim.set_reference(reference)
+    sim.set_reference(reference, plan_positions, plan_dt)
     clock.append(time.perf_counter())
     out = sim.run(reference["root_positions"].shape[1] - 1, progress.sub(0.15, 0.95))
     clock.append(time.perf_counter())
@@ -253,7 +289,7 @@ class PhysicsFollower:
         self.sim = sim
         path = np.concatenate([state.positions[:, -1:], plan.positions], 1)
         heads = np.concatenate([state.headings[:, -1:], plan.headings], 1)
-        sim.set_reference(sim.reference_for(path, heads, plan.dt, progress.sub(0.0, 0.1)))
+        sim.set_reference(sim.reference_for(path, heads, plan.dt, progress.sub(0.0, 0.1)), path, plan.dt)
         frames = int(round(seconds * CONTROL_HZ))
         out = sim.run(frames, progress.sub(0.1, 1.0))
         sim.reference = _tail(sim.reference, frames)  # what the next plan's reference blends from

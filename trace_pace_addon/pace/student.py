@@ -122,6 +122,18 @@ class StudentConfig:
         return cls(**data)
 
 
+class StudentControl:
+    """The student as a controller (follow.load_controller): PD targets as the tracker's residual actions."""
+
+    def __init__(self, student: Student):
+        self.student = student
+
+    def __call__(self, tracker: Tracker) -> np.ndarray:
+        with torch.no_grad():
+            targets = self.student(torch.from_numpy(student_observation(tracker))).numpy()
+        return residual_actions(tracker, targets)
+
+
 def _teacher(path):
     from .follow import load_tracker
     from .train import assist_cap_scales
@@ -214,6 +226,7 @@ def distil(config: StudentConfig, run_dir: Path, hours: float | None = None) -> 
         rng = np.random.default_rng([config.seed, state["restarts"]])
         print(f"resumed from {checkpoint}: epoch {state['epoch']}, {state['samples']:,} samples", flush=True)
     _, assist, cap_scales = _teacher(config.teacher)
+    meta = {"assist": assist, "assist_cap_scales": cap_scales}
     (run_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
     pool = _Pool(config, cap_scales, seed=config.seed + 7919 * state["restarts"])
     obs, labels = pool.reset()
@@ -270,24 +283,33 @@ def distil(config: StudentConfig, run_dir: Path, hours: float | None = None) -> 
             if state["epoch"] % config.refresh_clips_every == 0:
                 obs, labels = pool.refresh()
             if time.time() - last_save > config.checkpoint_minutes * 60:
-                _save(student, optimizer, state, config, assist, run_dir)
+                _save(student, optimizer, state, config, meta, run_dir)
                 last_save = time.time()
     finally:
-        _save(student, optimizer, state, config, assist, run_dir)
+        _save(student, optimizer, state, config, meta, run_dir)
         log_file.close()
         pool.close()
     return row
 
 
-def _save(student, optimizer, state, config, assist, run_dir: Path) -> None:
+def _save(student, optimizer, state, config, meta: dict, run_dir: Path) -> None:
     tmp = run_dir / "checkpoint.pt.part"
     torch.save({"model": student.state_dict(), "optimizer": optimizer.state_dict(), "state": state}, tmp)
     tmp.replace(run_dir / "checkpoint.pt")
     tmp = run_dir / "student.pt.part"
-    torch.save({"model": student.state_dict(), "student": student.config(), "assist": assist,
+    torch.save({"model": student.state_dict(), "student": student.config(), **meta,
                 "samples": int(state["samples"]), "hours": round(state["seconds"] / 3600, 3),
                 "train_config": json.dumps(asdict(config))}, tmp)
     tmp.replace(run_dir / "student.pt")
+
+
+def is_student_file(path) -> bool:
+    """Whether a policy file holds a student (else a tracker); unreadable files are the loaders' to report."""
+    from ..errors import UNREADABLE
+    try:
+        return "student" in torch.load(path, map_location="cpu", weights_only=True)
+    except UNREADABLE:
+        return False
 
 
 def load_student(path) -> tuple[Student, dict]:

@@ -243,7 +243,10 @@ def load_policy(path) -> tuple[ActorCritic, dict]:
 
 
 def assist_cap_scales(meta: dict) -> bool:
-    """Whether a policy file was trained with the level-scaled assist cap (older files: the fixed cap)."""
+    """Whether a policy file was trained with the level-scaled assist cap (older files: the fixed cap); a
+    student file says so itself (its teacher's setting)."""
+    if "assist_cap_scales" in meta:
+        return bool(meta["assist_cap_scales"])
     return bool(json.loads(str(meta.get("train_config", "{}"))).get("assist_cap_scales", False))
 
 
