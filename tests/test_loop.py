@@ -12,10 +12,11 @@ from trace_pace_addon.plan_follower import PlanFollower
 from trace_pace_addon.progress import Cancelled, Progress
 from trace_pace_addon.scene import CrowdScene
 
-# Captured with one torch thread from the code before the loop existed (commit 1141cf3: `plan_trace` and
-# `plan_orca` through `pipeline.plan`), keys "<scene>_<planner>_positions|headings|extra_<name>". TRACE's
-# sample choice depends on float rounding, so the numbers hold for one thread on this torch build. The TRACE
-# entries were captured again with issue 12's planner (routes, stand spots, path edits), which plans differently.
+# ORCA's numbers, captured with one torch thread from the code before the loop existed (commit 1141cf3:
+# `plan_orca` through `pipeline.plan`), keys "<scene>_orca_positions|headings|extra_<name>". TRACE has no such
+# reference: its sample choice turns float rounding into different runs on different machines (the same
+# commit gave the demo plans metres apart on two machines, docs/results/trace_authored.md), so TRACE is held
+# to what does not depend on the machine: one seed gives one result, on any number of threads.
 REFERENCE = Path(__file__).parent / "data" / "open_loop_reference.npz"
 
 
@@ -43,13 +44,11 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
-@pytest.mark.parametrize("planner", ["orca", "trace"])
 @pytest.mark.parametrize("name", ["demo", "small"])
-def test_open_loop_planning_gives_the_numbers_from_before_the_loop(name, planner, one_thread):
+def test_open_loop_orca_planning_gives_the_numbers_from_before_the_loop(name, one_thread):
     scene = pipeline.default_scene() if name == "demo" else small_scene()
-    options = {"samples": 4, "steps": 5} if (name, planner) == ("small", "trace") else None
-    result = pipeline.plan(scene, planner, planner_options=options)
-    prefix = f"{name}_{planner}_"
+    result = pipeline.plan(scene, "orca")
+    prefix = f"{name}_orca_"
     with np.load(REFERENCE) as ref:
         np.testing.assert_allclose(result.plan_positions, ref[prefix + "positions"], atol=1e-5)
         np.testing.assert_allclose(result.plan_headings, ref[prefix + "headings"], atol=1e-5)
@@ -57,8 +56,29 @@ def test_open_loop_planning_gives_the_numbers_from_before_the_loop(name, planner
     assert sorted(result.extras) == sorted(extras)
     for key, expected in extras.items():
         np.testing.assert_allclose(result.extras[key], expected, rtol=1e-5, atol=1e-5, err_msg=key)
-    if planner == "trace":  # the demo: 12 s = 20 + 20 + 20 + 20 + 40 steps, five plans
-        assert len(result.extras["trace_chosen_sample"]) == (5 if name == "demo" else 3)
+
+
+def test_open_loop_trace_planning_is_one_result_per_seed_on_any_number_of_threads():
+    threads = torch.get_num_threads()
+    options = {"samples": 4, "steps": 5}
+    try:
+        runs = []
+        for n in (1, 2, 1):
+            torch.set_num_threads(n)
+            runs.append(pipeline.plan(small_scene(), "trace", planner_options=options))
+    finally:
+        torch.set_num_threads(threads)
+    first = runs[0]
+    assert len(first.extras["trace_chosen_sample"]) == 3  # 8 s = 20 + 20 + 40 steps, three plans
+    for other in runs[1:]:
+        np.testing.assert_array_equal(other.plan_positions, first.plan_positions)
+        np.testing.assert_array_equal(other.plan_headings, first.plan_headings)
+        assert sorted(other.extras) == sorted(first.extras)
+        for key in first.extras:
+            np.testing.assert_array_equal(other.extras[key], first.extras[key], err_msg=key)
+    moved = pipeline.plan(CrowdScene.from_dict({**small_scene().to_dict(), "seed": 6}), "trace",
+                          planner_options=options)
+    assert np.abs(moved.plan_positions - first.plan_positions).max() > 1e-3  # the seed does matter
 
 
 class StraightPlanner:
