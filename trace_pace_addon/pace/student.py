@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -34,6 +33,7 @@ from torch import nn
 from .env import ACTION_SCALE, EnvConfig, Tracker, TrackingEnv, heading_of_root
 from .humanoid import NUM_HINGES
 from .policy import RunningNorm, mlp
+from .train import Processes
 from .value import POINTS, trajectory_observation
 
 SELF_SIZE = 1 + 6 + 6 + 2 * NUM_HINGES + 15  # the self-state block that starts Tracker.observe
@@ -169,40 +169,27 @@ def _worker(conn, env_config: EnvConfig, teacher_path: str) -> None:
             return
 
 
-class _Pool:
-    def __init__(self, config: StudentConfig, cap_scales: bool, seed: int):
-        ctx = mp.get_context("spawn")
-        self.conns, self.procs = [], []
-        for w in range(config.workers):
-            parent, child = ctx.Pipe()
-            env_config = EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
-                                   max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
-                                   assist_cap_scales=cap_scales, seed=seed * 1000 + w)
-            proc = ctx.Process(target=_worker, args=(child, env_config, config.teacher), daemon=True)
-            proc.start()
-            self.conns.append(parent)
-            self.procs.append(proc)
+class _Pool(Processes):
+    """The distillation's TrackingEnvs with their teachers, in processes; answers concatenated over them."""
 
-    def _all(self, command, payloads=None):
-        for i, c in enumerate(self.conns):
-            c.send((command, None if payloads is None else payloads[i]))
-        parts = [c.recv() for c in self.conns]
+    def __init__(self, config: StudentConfig, cap_scales: bool, seed: int):
+        super().__init__(_worker, [(EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
+                                              max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
+                                              assist_cap_scales=cap_scales, seed=seed * 1000 + w), config.teacher)
+                                   for w in range(config.workers)])
+
+    def _gather(self, command, payloads=None):
+        parts = self._all(command, payloads)
         return [np.concatenate([p[i] for p in parts]) for i in range(len(parts[0]))]
 
     def reset(self):
-        return self._all("reset")
+        return self._gather("reset")
 
     def refresh(self):
-        return self._all("refresh")
+        return self._gather("refresh")
 
     def step(self, targets: np.ndarray):
-        return self._all("step", np.split(targets, len(self.conns)))
-
-    def close(self) -> None:
-        for c in self.conns:
-            c.send(("close", None))
-        for p in self.procs:
-            p.join(timeout=5)
+        return self._gather("step", np.split(targets, len(self.conns)))
 
 
 LOG_COLUMNS = ["epoch", "samples", "hours", "beta", "loss", "falls_per_10s", "student_share", "assist_force_mean"]

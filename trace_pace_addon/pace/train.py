@@ -103,27 +103,40 @@ def _worker(conn, env_config: EnvConfig) -> None:
             return
 
 
-class WorkerPool:
-    """Several TrackingEnvs in processes, seen as one batch."""
+class Processes:
+    """Spawned worker processes, one pipe each: a command goes to all of them, their answers come back in order."""
 
-    def __init__(self, config: TrainConfig, seed: int):
+    def __init__(self, target, worker_args: list[tuple]):
         ctx = mp.get_context("spawn")
         self.conns, self.procs = [], []
-        for w in range(config.workers):
+        for args in worker_args:
             parent, child = ctx.Pipe()
-            env_config = EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
-                                   max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
-                                   assist_cap_scales=config.assist_cap_scales,
-                                   style_features=config.style_weight > 0, seed=seed * 1000 + w)
-            proc = ctx.Process(target=_worker, args=(child, env_config), daemon=True)
+            proc = ctx.Process(target=target, args=(child, *args), daemon=True)
             proc.start()
             self.conns.append(parent)
             self.procs.append(proc)
 
-    def _all(self, command, payloads=None):
+    def _all(self, command, payloads=None) -> list:
         for i, c in enumerate(self.conns):
             c.send((command, None if payloads is None else payloads[i]))
         return [c.recv() for c in self.conns]
+
+    def close(self) -> None:
+        for c in self.conns:
+            c.send(("close", None))
+        for p in self.procs:
+            p.join(timeout=5)
+
+
+class WorkerPool(Processes):
+    """Several TrackingEnvs in processes, seen as one batch."""
+
+    def __init__(self, config: TrainConfig, seed: int):
+        super().__init__(_worker, [(EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
+                                              max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
+                                              assist_cap_scales=config.assist_cap_scales,
+                                              style_features=config.style_weight > 0, seed=seed * 1000 + w),)
+                                    for w in range(config.workers)])
 
     def reset(self) -> np.ndarray:
         return np.concatenate(self._all("reset"))
@@ -149,12 +162,6 @@ class WorkerPool:
 
     def refresh(self) -> None:
         self._all("refresh")
-
-    def close(self) -> None:
-        for c in self.conns:
-            c.send(("close", None))
-        for p in self.procs:
-            p.join(timeout=5)
 
 
 # ---------------------------------------------------------------- PPO
