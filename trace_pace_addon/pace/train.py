@@ -344,7 +344,7 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
             stats = ppo_update(policy, optimizer, (all_obs, flat(torch.stack(buf_act)), flat(torch.stack(buf_logp)),
                                                    flat(adv), flat(returns)), config)
             policy.norm.update(all_obs)
-            judged = style.update()["policy_judged_mocap"] if style is not None else float("nan")
+            judged = round(style.update()["policy_judged_mocap"], 3) if style is not None else ""
 
             samples = config.steps_per_epoch * num_envs
             state["epoch"] += 1
@@ -363,7 +363,7 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
                           round(float(forces.mean()), 1), round(float(forces.max()), 1), round(stats["kl"], 5),
                           f"{stats['lr']:.2e}", round(stats["value_loss"], 4),
                           round(samples / (time.time() - epoch_start)), round(stats["symmetry"], 5),
-                          round(float(np.mean(style_rewards)), 4) if style_rewards else "", round(judged, 3)])
+                          round(float(np.mean(style_rewards)), 4) if style_rewards else "", judged])
             log_file.flush()
             if state["epoch"] % 10 == 0:
                 print(f"epoch {state['epoch']} samples {state['samples']:,} reward {torch.stack(buf_rew).mean():.3f} "
