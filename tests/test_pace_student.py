@@ -110,3 +110,15 @@ def test_a_student_file_drives_the_physics_follower_from_the_plan(tmp_path):
     expected = tr.reference_targets() + 0.3 * np.clip(StudentControl(load_student(tmp_path / "student.pt")[0])(tr), -4, 4)
     sim.run(1)
     np.testing.assert_allclose(sim.world.data.ctrl[sim.world.actuators], expected, atol=1e-5)
+
+
+def test_the_buffer_keeps_the_most_recent_labelled_states():
+    from trace_pace_addon.pace.student import _Buffer
+    buffer = _Buffer(5)
+    for start in (0, 3, 6):  # 3 states at a time: 9 added, the last 5 kept
+        ids = torch.arange(start, start + 3, dtype=torch.float32)
+        buffer.add(ids[:, None].expand(3, OBS_SIZE), ids[:, None].expand(3, 69))
+    assert buffer.filled == 5
+    assert sorted(buffer.obs[:, 0].tolist()) == [4.0, 5.0, 6.0, 7.0, 8.0]
+    obs, labels = buffer.sample(50)
+    assert set(obs[:, 0].tolist()) <= {4.0, 5.0, 6.0, 7.0, 8.0} and torch.equal(obs[:, 0], labels[:, 0])

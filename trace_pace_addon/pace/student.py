@@ -192,6 +192,26 @@ class _Pool(Processes):
         return self._gather("step", np.split(targets, len(self.conns)))
 
 
+class _Buffer:
+    """The most recent `size` labelled states, in preallocated rings (an epoch adds to them in place)."""
+
+    def __init__(self, size: int):
+        self.obs, self.labels = torch.zeros((size, OBS_SIZE)), torch.zeros((size, NUM_HINGES))
+        self.next, self.filled = 0, 0
+
+    def add(self, obs: torch.Tensor, labels: torch.Tensor) -> None:
+        size = len(self.obs)
+        obs, labels = obs[-size:], labels[-size:]
+        rows = (self.next + torch.arange(len(obs))) % size
+        self.obs[rows], self.labels[rows] = obs, labels
+        self.next = (self.next + len(obs)) % size
+        self.filled = min(size, self.filled + len(obs))
+
+    def sample(self, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+        rows = torch.randint(self.filled, (count,))
+        return self.obs[rows], self.labels[rows]
+
+
 LOG_COLUMNS = ["epoch", "samples", "hours", "beta", "loss", "falls_per_10s", "student_share", "assist_force_mean"]
 
 
@@ -222,8 +242,7 @@ def distil(config: StudentConfig, run_dir: Path, hours: float | None = None) -> 
     log = csv.writer(log_file)
     if new_log:
         log.writerow(LOG_COLUMNS)
-    buf_obs = torch.zeros((0, OBS_SIZE))
-    buf_lab = torch.zeros((0, NUM_HINGES))
+    buffer = _Buffer(config.buffer)
     started = last_save = time.time()
     base_seconds = state["seconds"]
     row: dict = {}
@@ -245,12 +264,11 @@ def distil(config: StudentConfig, run_dir: Path, hours: float | None = None) -> 
                 forces.append(force)
             new_obs = torch.from_numpy(np.concatenate(seen_obs))
             student.norm.update(new_obs)
-            buf_obs = torch.cat([buf_obs, new_obs])[-config.buffer:]
-            buf_lab = torch.cat([buf_lab, torch.from_numpy(np.concatenate(seen_lab))])[-config.buffer:]
+            buffer.add(new_obs, torch.from_numpy(np.concatenate(seen_lab)))
             losses = []
             for _ in range(config.updates_per_epoch):
-                rows = torch.randint(len(buf_obs), (config.batch,))
-                loss = ((student(buf_obs[rows]) - buf_lab[rows]) ** 2).mean()
+                batch_obs, batch_labels = buffer.sample(config.batch)
+                loss = ((student(batch_obs) - batch_labels) ** 2).mean()
                 optimizer.zero_grad()
                 loss.backward()
                 optimizer.step()
