@@ -115,9 +115,9 @@ def aims(s, time, reached, start=None):
     return P.targets(s, P.Routes(s), spots, start, time, reached, 52, 0.1)
 
 
-def objectives(s, time, reached):
+def objectives(s, time, reached, start=None):
     gen = torch.Generator().manual_seed(0)
-    return P.scene_objectives(s, maps.WorldRaster.from_scene(s), aims(s, time, reached), gen)
+    return P.scene_objectives(s, maps.WorldRaster.from_scene(s), aims(s, time, reached, start), gen)
 
 
 def test_objectives_follow_the_scene_guidance():
@@ -128,9 +128,18 @@ def test_objectives_follow_the_scene_guidance():
     assert names(objs) == {"waypoint", "timed_route", "agent_avoidance", "obstacle_avoidance", "social_groups"}
     wp = next(o for o in objs if o.name == "waypoint")
     assert wp.agents.tolist() == [True, False, False]  # 6.1 m < 5.2 s x 1.2 m/s: the any-time loss
-    # the second waypoint is timed at 7.5 s: from t = 4 s it is 35 steps ahead, the at-time loss
+    # the second waypoint is timed at 7.5 s: from t = 4 s it is 35 steps ahead, the at-time loss, with
+    # its route still walked at the on-time pace (4.2 m from the first waypoint: 1.2 m/s)
+    at_first = s.positions().copy()
+    at_first[0] = [6, 1]
+    objs = objectives(s, 4.0, [1, 0, 0], at_first)
+    assert "final_at_time" in names(objs) and not {"waypoint", "waypoint_at_time"} & names(objs)
+    assert next(o for o in objs if o.name == "final_at_time").unedited  # scored before the stop edit
+    assert next(o for o in objs if o.name == "timed_route").agents.tolist() == [True, False, False]
+    # still at the start, 9.5 m in 3.5 s (2.7 m/s) is beyond MAX_SPEED: late, it is aimed at any time
     objs = objectives(s, 4.0, [1, 0, 0])
-    assert "waypoint_at_time" in names(objs) and "waypoint" not in names(objs)
+    assert not {"waypoint_at_time", "final_at_time"} & names(objs)
+    assert next(o for o in objs if o.name == "waypoint").agents.tolist() == [True, False, False]
     s2 = scene(agent_avoidance=False, social_groups=False, obstacle_avoidance=False, waypoints=False,
                target_speed=1.0, speed_limit=1.5, weights={"min_speed": 10.0, "target_speed": 5.0})
     objs = objectives(s2, 0.0, [0, 0, 0])
@@ -141,8 +150,10 @@ def test_objectives_follow_the_scene_guidance():
 def test_final_waypoint_gets_low_speed_after_arrival_then_the_stay_loss():
     s = scene()
     names = lambda objs: {o.name for o in objs}
-    # the final waypoint (timed 7.5 s) from t = 4 s: at-time at step 34 and low speed after arrival
-    objs = objectives(s, 4.0, [1, 0, 0])
+    # the final waypoint (timed 7.5 s) from t = 4 s at the first one: at-time at step 34 and low speed after arrival
+    at_first = s.positions().copy()
+    at_first[0] = [6, 1]
+    objs = objectives(s, 4.0, [1, 0, 0], at_first)
     assert next(o for o in objs if o.name == "arrival_speed").agents.tolist() == [True, False, False]
     assert "waypoint_stay" not in names(objs)
     objs = objectives(s, 0.0, [0, 0, 0])

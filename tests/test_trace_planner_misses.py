@@ -112,3 +112,11 @@ def test_turning_round_from_a_backward_start_speed_stands_and_turns():
     turn_round(pos, head, start, heading=0.0, speed=-0.4, angle=math.pi, dt=0.1)  # crashed: negative repeat
     assert np.isfinite(pos).all() and np.allclose(pos[0], start)  # no braking run-out: it turns where it is
     assert head[-1] == np.float64(math.pi) and pos[-1][0] < 0  # then walks the sample turned round
+
+
+def test_a_timed_final_waypoint_in_the_horizon_keeps_its_on_time_route():
+    # the demo's north walkers: the at-time loss alone let the choice take samples that rushed at 3-4 m/s
+    s = scene([{"id": "a", "position": [0.0, 0.0], "speed": 1.0, "waypoints": [{"position": [8.0, 0.0], "time": 4.5}]}])
+    t = P.targets(s, P.Routes(s), spots_of(s)[0], s.positions(), 0.0, [0], 52, 0.1)
+    assert t.walking[0] and t.step[0] == 44
+    np.testing.assert_allclose(t.route[0, :, 0], np.minimum(8.0 * (np.array(P.ROUTE_STEPS) + 1) / 45, 8.0), atol=1e-9)

@@ -1,5 +1,7 @@
 """Guided sampling on an untrained (random) TRACE network: shapes, seeding, progress/cancel, and that
 gradient guidance and filtering actually steer the result."""
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -141,6 +143,12 @@ def test_finalise_edits_plans_before_the_choice_and_guidance_only_losses_are_not
     favour0 = G.Objective("shaping", 1e6, lambda p: torch.arange(4.0)[None].expand(1, 4).clone(), select=False)
     r = sample(model, sch, ctx, [waypoint, favour0], opts, seed=0, finalise=finalise)
     assert r.chosen.tolist() == [2] and set(r.losses) == {"waypoint", "shaping"}
+    # scored before the edit (an at-time loss the edit would zero): sample 2's move does not count
+    unedited = dataclasses.replace(waypoint, unedited=True)
+    plain = sample(model, sch, ctx, [waypoint], opts, seed=0)
+    r = sample(model, sch, ctx, [unedited], opts, seed=0, finalise=finalise)
+    np.testing.assert_allclose(r.losses["waypoint"], plain.losses["waypoint"], rtol=1e-6)
+    assert r.chosen.tolist() == plain.chosen.tolist() and np.allclose(r.positions[0, 2], [1.0, 7.0])
 
 
 def test_ddim_with_eta_1_is_the_ddpm_posterior_and_every_solver_ends_on_x0():

@@ -38,6 +38,7 @@ class Objective:
     loss: Callable[[Plans], torch.Tensor]  # -> (N, S)
     agents: Optional[torch.Tensor] = None  # (N,) bool: which agents the loss applies to; None = all
     select: bool = True  # also counted when choosing among the samples (filtering); False = guidance only
+    unedited: bool = False  # scored on the samples before the planner's path edits (`finalise`)
     # for losses that couple agents through symmetric pair terms (agent avoidance): samples (N, S, T, 2),
     # fixed plans (K, T, 2) of the agents `cols` (K,) -> (N, S, K) pair terms, zero where an agent meets
     # itself; the loss of agent i is the sum of its pair terms. Lets the joint choice update in O(N S T).

@@ -10,8 +10,10 @@ benchmark): its first unreached waypoint (`CrowdState.next_waypoints`), reached 
 the ORCA baseline's roadmap corners round obstacles, then the waypoints after it). The guidance holds the
 plan to the route's points at several steps of the horizon (`guidance.waypoint_path`, ROUTE_STEPS), walked
 at the preferred speed or, with a timed waypoint ahead, at the speed that arrives on time over the route's
-length (a timed route, never past a timed waypoint before its time); a waypoint within reach also gets the
-any-time loss (timed and in the horizon: the at-time loss). Head-on routes step to their right
+length (a timed route, never past a timed waypoint before its time, and kept up to a timed final waypoint
+in the horizon); a waypoint within reach also gets the any-time loss (timed and in the horizon: the at-time
+loss, for a final one scored on the samples before the path edits below; one that MAX_SPEED cannot make on
+time is late and aimed at any time). Head-on routes step to their right
 (`_keep_right`); walking groups share a pace and, bound for one place, a formation (`_pace_groups`).
 Agents whose final waypoints are too close to all stand on get stand spots around them (`stand_spots`),
 and stand closer to each other there than the social distance.
@@ -398,14 +400,17 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
                 t.speed[i] = min(need, MAX_SPEED)
         if a.waypoints[k].time is not None and t.wait[i] < 0:
             step = int(round((a.waypoints[k].time - time_now) / dt)) - 1
-            t.step[i] = step if 0 <= step < horizon else -1
+            # late (out of reach by its step at MAX_SPEED): aimed at any time, the route at MAX_SPEED
+            on_time = 0 <= step < horizon and arcs[0] <= (step + 1) * dt * MAX_SPEED
+            t.step[i] = step if on_time else -1
         t.reach[i] = arcs[0] <= span * t.speed[i] or t.step[i] >= 0
         # the route's points at ROUTE_STEPS: walked at the route's speed from now (a waiting agent's samples
         # are walked after its wait, so from now as well), up to a timed waypoint in the horizon at its step
         # and on from there at the preferred speed, never past a later timed waypoint before its time, and
-        # standing at the end of the route; none where a timed final waypoint lies in the horizon (the
-        # at-time loss takes it there on time)
-        t.walking[i] = not (t.final[i] and t.step[i] >= 0)
+        # standing at the end of the route (a timed final waypoint in the horizon keeps its route too: the
+        # at-time loss alone says nothing of the pace before its step, and the choice then took samples
+        # that rushed there at 3-4 m/s and were settled onto it early)
+        t.walking[i] = True
         steps = np.asarray(ROUTE_STEPS) + 1
         ahead = steps * dt * t.speed[i]
         if headings is not None and len(line) > 1 and t.wait[i] < 0:
@@ -504,9 +509,13 @@ def scene_objectives(scene: CrowdScene, raster: maps.WorldRaster, plan: Targets,
     if any_time.any():
         objectives.append(G.Objective("waypoint", weights["waypoint"],
                                       lambda p: G.waypoint_any_time(p.positions, t_goal), mask(any_time)))
-    if at_time.any():
-        objectives.append(G.Objective("waypoint_at_time", weights["waypoint"],
-                                      lambda p: G.waypoint_at_time(p.positions, t_goal, t_step), mask(at_time)))
+    # a final one is scored before the stop edit, which settles a sample that rushed there early onto it (the
+    # choice then preferred samples at 3-4 m/s on the demo over those on the on-time pace); an intermediate
+    # one after it (the bend at its step is what the agent walks)
+    for name, agents in (("waypoint_at_time", at_time & ~plan.final), ("final_at_time", at_time & plan.final)):
+        if agents.any():
+            objectives.append(G.Objective(name, weights["waypoint"], lambda p: G.waypoint_at_time(p.positions, t_goal, t_step),
+                                          mask(agents), unedited=name == "final_at_time"))
     if done.any():
         zero = torch.zeros(n, dtype=torch.long)
         objectives.append(G.Objective("waypoint_stay", weights["waypoint"],

@@ -272,9 +272,11 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
 
     with torch.no_grad():
         final = plans(x)
+        unedited = evaluate([o for o in objectives if o.unedited], final) if finalise is not None else {}
         if finalise is not None:
             final = finalise(final)
-        losses = {k: v.detach() for k, v in evaluate(objectives, final).items()}
+        losses = {k: v.detach() for k, v in {**evaluate([o for o in objectives if o.name not in unedited], final),
+                                             **unedited}.items()}
     scored = [o for o in objectives if o.select]
     scored_losses = {o.name: losses[o.name] for o in scored}
     chosen = choose(scored_losses, n, s, options.mode != "none")
