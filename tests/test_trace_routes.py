@@ -149,3 +149,40 @@ def test_chosen_plans_that_still_overlap_are_separated_where_a_free_sample_exist
     np.testing.assert_allclose(cross[1, 0, 10:], walk[:10])  # then its plan
     np.testing.assert_allclose(speeds[1, 0], [0.0] * 10 + [1.1] * 10)
     assert np.linalg.norm(cross[0, 0] - cross[1, 0], axis=-1).min() >= 0.6
+
+
+def test_a_route_that_turns_back_at_a_waypoint_waits_there_for_the_turn():
+    # 1.45 m short of a corner, the next waypoint 10 m back the way it came: the route's later points
+    # stay at the corner for the stop and the turn (they ran back from it at once, and the choice took
+    # samples that turned back short of it)
+    s = scene([{"id": "a", "position": [9.6, 3.6], "heading": math.pi / 2, "speed": 1.4,
+                "waypoints": [{"position": [10.0, 5.0]}, {"position": [10.0, -5.0]}]}])
+    t = aims(s, 0.0, [0], headings=np.array([math.pi / 2]))
+    gap = math.hypot(0.4, 1.4)
+    angle = math.pi - math.atan2(0.4, 1.4)  # the way in, then straight back south
+    delay = angle / P.TURN_RATE + 2 * 1.4 / P.STOP_DECELERATION
+    ahead = (np.asarray(P.ROUTE_STEPS) + 1) * 0.1 * 1.4
+    expected = np.where(ahead > gap, np.maximum(gap, ahead - delay * 1.4), ahead)
+    back = lambda p: abs(p[0] - 10.0) < 1e-9 and p[1] < 5.0 - 1e-9  # on the leg south from the corner
+    along_route = lambda p: gap + 5.0 - p[1] if back(p) else float(np.linalg.norm(p - [9.6, 3.6]))
+    np.testing.assert_allclose([along_route(p) for p in t.route[0]], expected, atol=1e-6)
+    assert np.linalg.norm(t.route[0, 1] - [10.0, 5.0]) < 1e-6  # at 2 s still at the corner
+    # a corner turned by 90 degrees costs no delay
+    s = scene([{"id": "a", "position": [8.0, 5.0], "heading": 0.0, "speed": 1.4,
+                "waypoints": [{"position": [10.0, 5.0]}, {"position": [10.0, -5.0]}]}])
+    t = aims(s, 0.0, [0], headings=np.array([0.0]))
+    np.testing.assert_allclose(t.route[0, 1], [10.0, 5.0 - (2.0 * 1.4 - 2.0)], atol=1e-6)
+
+
+def test_an_agent_short_of_a_corner_it_must_turn_back_at_reaches_it_then_walks_back_with_the_bundled_weights():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        s = CrowdScene.from_dict({"version": 1, "duration": 14.0, "seed": 0, "agents": [
+            {"id": "a", "position": [9.6, 3.6], "heading": math.pi / 2, "speed": 1.4,
+             "waypoints": [{"position": [10.0, 5.0]}, {"position": [10.0, -5.0]}]}]})
+        pos = plan(s, "trace").plan_positions[0]
+    finally:
+        torch.set_num_threads(threads)
+    assert np.linalg.norm(pos - [10.0, 5.0], axis=1).min() < 0.5  # it hovered 1.0-1.4 m short for the whole scene
+    assert np.linalg.norm(pos[-1] - [10.0, -5.0]) < 0.5

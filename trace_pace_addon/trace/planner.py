@@ -422,6 +422,9 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
                              arcs[0] + (steps - t.step[i] - 1) * dt * a.speed)
         elif timed is not None and a.waypoints[timed].time > time_now + span:
             ahead = np.minimum(ahead, arcs[timed - k])
+        if t.reach[i] and not t.final[i]:  # where the route turns back at the waypoint, it stops and turns first
+            delay = _turn_back_delay(line, arcs[0], t.speed[i])
+            ahead = np.where(ahead > arcs[0], np.maximum(arcs[0], ahead - delay * t.speed[i]), ahead)
         t.route[i] = [along(line, d) for d in ahead]
         t.line[i] = line
     _keep_right(scene, t, start)
@@ -435,6 +438,20 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
             ok = np.ones(formation.shape[:2], bool) if clear is None else clear(formation)
             t.route[m] = np.where(ok[..., None], formation, t.route[m])
     return t
+
+
+def _turn_back_delay(line: np.ndarray, arc: float, speed: float) -> float:
+    """Seconds an agent loses where its route `line` turns back by more than TURN_AROUND at its waypoint
+    `arc` metres along it: stopping, turning standing at TURN_RATE, walking off again. Without it the
+    route's later points ran back from the waypoint at once, so the choice took samples that turned back
+    short of it (a single agent 1.5 m short of a corner it walked towards hovered there for 10 s)."""
+    before = along(line, arc) - along(line, max(arc - 0.5, 0.0))
+    after = along(line, arc + 0.5) - along(line, arc)
+    norms = float(np.linalg.norm(before) * np.linalg.norm(after))
+    if norms < 1e-9:
+        return 0.0
+    angle = math.acos(float(np.clip(before @ after / norms, -1.0, 1.0)))
+    return angle / TURN_RATE + 2 * speed / STOP_DECELERATION if angle > TURN_AROUND else 0.0
 
 
 def _keep_right(scene: CrowdScene, t: Targets, start: np.ndarray) -> None:
