@@ -348,13 +348,17 @@ class Targets:
     final: np.ndarray  # (N,) bool: the goal is the end of the route
     done: np.ndarray  # (N,) bool: standing at the end of the route
     route: np.ndarray  # (N, K, 2) where the route has them at the ROUTE_STEPS of the horizon
-    walking: np.ndarray  # (N,) bool: the route applies
     wait: np.ndarray  # (N,) step until which the agent stands at its (timed) goal before walking on, -1 none
     wait_at: np.ndarray  # (N, 2) where it waits
     speed: np.ndarray  # (N,) the speed the route is walked at (preferred, or what arrives on time)
     timed: np.ndarray  # (N,) bool: the route's speed is set by a timed waypoint ahead
     line: list  # per agent its route's polyline (K, 2) from its position (None without one)
     turn: np.ndarray  # (N,) radians from its heading to its route where it must turn round first, else 0
+
+    @property
+    def walking(self) -> np.ndarray:
+        """(N,) bool: the route applies (an agent with waypoints left to walk to)."""
+        return np.array([line is not None for line in self.line], dtype=bool)
 
 
 def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndarray, time_now: float,
@@ -367,7 +371,7 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
     `clear(points (..., 2)) -> (...)` bool: where a body may stand (group formations keep to it)."""
     n, span = len(scene.agents), horizon * dt
     t = Targets(target=np.full(n, -1), goal=start.copy(), reach=np.zeros(n, bool), step=np.full(n, -1),
-                final=np.zeros(n, bool), done=np.zeros(n, bool), walking=np.zeros(n, bool),
+                final=np.zeros(n, bool), done=np.zeros(n, bool),
                 route=np.repeat(start[:, None], len(ROUTE_STEPS), 1),
                 wait=np.full(n, -1), wait_at=start.copy(), speed=np.array([max(a.speed, 0.1) for a in scene.agents]),
                 timed=np.zeros(n, bool), line=[None] * n, turn=np.zeros(n))
@@ -410,7 +414,6 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
         # standing at the end of the route (a timed final waypoint in the horizon keeps its route too: the
         # at-time loss alone says nothing of the pace before its step, and the choice then took samples
         # that rushed there at 3-4 m/s and were settled onto it early)
-        t.walking[i] = True
         steps = np.asarray(ROUTE_STEPS) + 1
         ahead = steps * dt * t.speed[i]
         if headings is not None and len(line) > 1 and t.wait[i] < 0:
@@ -486,7 +489,7 @@ def _pace_groups(scene: CrowdScene, t: Targets, start: np.ndarray, span: float) 
     index = {a.id: i for i, a in enumerate(scene.agents)}
     for members in scene.groups:
         m = np.array([index[g] for g in members
-                      if t.line[index[g]] is not None and t.walking[index[g]] and not t.timed[index[g]]
+                      if t.line[index[g]] is not None and not t.timed[index[g]]
                       and t.wait[index[g]] < 0], dtype=np.int64)
         if len(m) < 2:
             continue

@@ -271,12 +271,12 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
         progress.report((k + 1) / total, f"denoising step {k + 1}/{total}")
 
     with torch.no_grad():
-        final = plans(x)
-        unedited = evaluate([o for o in objectives if o.unedited], final) if finalise is not None else {}
+        final = unedited = plans(x)
         if finalise is not None:
             final = finalise(final)
-        losses = {k: v.detach() for k, v in {**evaluate([o for o in objectives if o.name not in unedited], final),
-                                             **unedited}.items()}
+        losses = {**evaluate([o for o in objectives if not o.unedited], final),
+                  **evaluate([o for o in objectives if o.unedited], unedited)}
+        losses = {k: v.detach() for k, v in losses.items()}
     scored = [o for o in objectives if o.select]
     scored_losses = {o.name: losses[o.name] for o in scored}
     chosen = choose(scored_losses, n, s, options.mode != "none")
