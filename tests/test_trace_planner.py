@@ -234,3 +234,24 @@ def test_settling_onto_the_final_waypoint_decelerates_without_overshoot():
     edit(s, [1], np.array([[2.8, 0.0]]), pos2)
     np.testing.assert_allclose(pos2[-1], [3, 0])
     assert np.linalg.norm(pos2 - [3, 0], axis=-1).max() <= 0.2 + 1e-9
+
+
+def test_agents_standing_at_their_spot_keep_the_stop_edits_path_and_are_not_sampled():
+    s = CrowdScene.from_dict({"version": 1, "duration": 5.0, "agents": [
+        {"id": "here", "position": [3.3, 0], "heading": 0.0, "waypoints": [{"position": [3, 0]}]},
+        {"id": "walking", "position": [0, 3], "heading": 0.0, "waypoints": [{"position": [6, 3]}]},
+        {"id": "early", "position": [0, -3], "heading": 0.0,  # at a timed waypoint 4 s early: waits there
+         "waypoints": [{"position": [0.2, -3], "time": 4.0}, {"position": [5, -3]}]},
+        {"id": "idle", "position": [0, 6], "heading": 1.0}]})
+    start, heading = s.positions(), np.array([0.0, 0.0, 0.0, 1.0])
+    plan = aims(s, 0.0, [0, 0, 0, 0], start)
+    fixed = P.standing(plan, start, heading, 52, 0.1)
+    assert fixed.agents.tolist() == [True, False, False, False]
+    path, head = fixed.positions[0], fixed.headings[0]
+    # the stop edit of any sample of that agent gives the same path: settle onto the spot, then stand
+    for sample in (np.zeros((52, 2)), np.random.default_rng(0).normal(size=(52, 2)) * 3):
+        pos = sample.copy()
+        edit(s, [0, 0, 0, 0], start, pos)
+        np.testing.assert_allclose(pos, path)
+    assert np.allclose(path[-1], plan.goal[0]) and np.allclose(head, 0.0)
+    assert fixed.speeds[0, -1] == 0 and fixed.speeds[0].max() < 0.5

@@ -11,7 +11,8 @@ from trace_pace_addon.trace import guidance as G
 from trace_pace_addon.trace.config import DiffusionConfig, ModelConfig
 from trace_pace_addon.trace.diffusion import Normaliser, Schedule, Stepper, cosine_alphas_cumprod
 from trace_pace_addon.trace.model import TraceModel
-from trace_pace_addon.trace.sampler import Context, SamplerOptions, sample
+from trace_pace_addon.trace import sampler as sampler_module
+from trace_pace_addon.trace.sampler import Context, FixedPaths, SamplerOptions, sample
 
 ORCA_ADD = [-3.54, 0.004, -1.36, 0.002, 0.015, 0.0006]
 ORCA_DIV = [2.30, 0.46, 0.43, 0.19, 0.26, 0.18]
@@ -200,7 +201,8 @@ def test_options_are_checked():
 
 
 @pytest.mark.parametrize("mode,through", [("clean", True), ("clean", False), ("noisy", True)])
-def test_the_same_seed_gives_the_same_samples_on_any_thread_count(mode, through):
+def test_the_same_seed_gives_the_same_samples_on_any_thread_count(mode, through, monkeypatch):
+    monkeypatch.setattr(sampler_module, "BLOCK_ROWS", 4)  # 3 agents x 5 samples in 4 blocks
     model, ctx, sch = tiny_model(), context(), Schedule(sample_steps=4)
     goal = torch.tensor([[2.0, 2.0], [5.0, -2.0], [6.0, 2.5]])
     obj = [G.Objective("waypoint", 3e4, lambda p: G.waypoint_any_time(p.positions, goal)),
@@ -219,3 +221,37 @@ def test_the_same_seed_gives_the_same_samples_on_any_thread_count(mode, through)
         np.testing.assert_array_equal(r.positions, runs[0].positions)
         np.testing.assert_array_equal(r.chosen, runs[0].chosen)
     assert runs[0].positions.shape == (3, 5, 52, 2)
+
+
+def test_fixed_agents_keep_their_path_are_not_denoised_and_the_guidance_sees_them():
+    model, ctx, sch = tiny_model(), context(n=3), Schedule(sample_steps=10)
+    model.denoiser = PassThrough()
+    rows = []
+    forward = model.forward
+    model.forward = lambda x, *a: (rows.append(len(x)), forward(x, *a))[1]
+    spot = torch.tensor([3.0, 2.0])  # agent 1 stands 2 m to the side of its start
+    standing = np.broadcast_to(spot.numpy(), (1, 52, 2)).copy()
+    fixed = FixedPaths(np.array([False, True, False]), standing, np.zeros((1, 52)), np.zeros((1, 52)))
+    seen = []
+
+    def towards_agent_1(p):  # agent 0's end pulled to wherever agent 1 is: it must be the fixed spot
+        seen.append(p.positions[1].detach().clone())
+        gap = (p.positions[0, :, -1] - p.positions[1, :, -1]).norm(dim=-1)  # (S,)
+        return torch.stack([gap, torch.zeros_like(gap), torch.zeros_like(gap)])
+
+    pull = [G.Objective("pull", 50.0, towards_agent_1)]
+    opts = SamplerOptions(samples=5, steps=10, mode="clean", solver="ddpm", guidance_scale=1.0)
+    r = sample(model, sch, ctx, pull, opts, seed=0, fixed=fixed)
+    assert r.positions.shape == (3, 5, 52, 2)
+    np.testing.assert_allclose(r.positions[1], np.broadcast_to(standing, (5, 52, 2)), atol=1e-6)
+    assert seen and all(torch.allclose(p, spot) for p in seen)
+    assert rows and set(rows) == {10}  # agents 0 and 2 x 5 samples: agent 1 is never denoised
+    unguided = sample(model, sch, ctx, pull, dataclasses.replace(opts, mode="none"), seed=0, fixed=fixed)
+    gap = lambda res: np.linalg.norm(res.positions[0, :, -1] - spot.numpy(), axis=-1).mean()
+    assert gap(r) < 0.5 * gap(unguided)  # the gradient through the inserted rows reaches agent 0
+    # everyone fixed: nothing is denoised, the paths come back as given
+    rows.clear()
+    everyone = FixedPaths(np.ones(3, bool), np.broadcast_to(standing, (3, 52, 2)).copy(), np.zeros((3, 52)),
+                          np.zeros((3, 52)))
+    r = sample(model, sch, ctx, pull, opts, seed=0, fixed=everyone)
+    assert rows == [] and np.allclose(r.positions, spot.numpy()) and r.chosen.shape == (3,)

@@ -27,7 +27,9 @@ def crossing(agents: int = 8, duration: float = 4.4) -> CrowdScene:
                                  "obstacles": [{"polygon": [[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]}]})
 
 
-def test_a_scene_plans_identically_on_one_and_two_threads():
+def test_a_scene_plans_identically_on_one_and_two_threads(monkeypatch):
+    from trace_pace_addon.trace import sampler
+    monkeypatch.setattr(sampler, "BLOCK_ROWS", 40)  # 8 agents x 20 samples in 4 blocks, not 1
     scene, threads = crossing(), torch.get_num_threads()
     results = []
     try:
@@ -42,12 +44,17 @@ def test_a_scene_plans_identically_on_one_and_two_threads():
 
 
 def test_network_threads_follow_torch_capped_by_the_usable_cores():
-    from trace_pace_addon.trace.sampler import CHUNKS, default_workers
+    from trace_pace_addon.trace.sampler import MAX_BLOCKS, default_workers
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
         assert default_workers() == 1
         torch.set_num_threads(64)
-        assert default_workers() == min(CHUNKS, len(os.sched_getaffinity(0)))
+        assert default_workers() == min(MAX_BLOCKS, len(os.sched_getaffinity(0)))
     finally:
         torch.set_num_threads(threads)
+
+
+def test_batches_split_into_blocks_by_their_size_alone():
+    from trace_pace_addon.trace.sampler import MAX_BLOCKS, blocks
+    assert [blocks(r) for r in (1, 100, 160, 400, 600, 880, 10**6)] == [1, 1, 1, 2, 4, 4, MAX_BLOCKS]

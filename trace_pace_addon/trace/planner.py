@@ -54,7 +54,7 @@ from . import guidance as G
 from .config import TraceConfig
 from .diffusion import Normaliser, Schedule
 from .model import TraceModel
-from .sampler import Context, SamplerOptions, WarmStart, sample
+from .sampler import Context, FixedPaths, SamplerOptions, WarmStart, sample
 from .weights import weights_for
 
 ASSETS = Path(__file__).resolve().parents[2] / "assets" / "trace"
@@ -662,10 +662,13 @@ class TracePlanner:
                       lambda i, p: memory.walkable.clearance(p) >= radii[i] - CLEAR_TOLERANCE)
         use_stops = scene.guidance.waypoints and guided
         finalise = stops if use_stops else None
+        fixed = None
         if self.locked is not None:
             objectives, finalise = self.locked.pin_trace(state, horizon, objectives, finalise)
+        elif use_stops:
+            fixed = standing(aims, start, start_heading, horizon, dt)
         result = sample(self.model, self.schedule, ctx, objectives, self.options, seed=scene.seed * 1000 + memory.plans,
-                        progress=progress, finalise=finalise, previous=memory.previous, now=state.time)
+                        progress=progress, finalise=finalise, previous=memory.previous, now=state.time, fixed=fixed)
         if guided and scene.guidance.agent_avoidance and self.locked is None:
             off = result.losses.get("obstacle_avoidance")
             allowed = None if off is None else off <= off[np.arange(len(off)), result.chosen][:, None]
@@ -681,6 +684,20 @@ class TracePlanner:
         return Plan(positions=pos, headings=head, dt=dt, speeds=speeds, extras=extras,
                     planner_state=dataclasses.replace(memory, plans=memory.plans + 1,
                                                       previous=WarmStart(state.time, result.headings, result.speeds)))
+
+
+def standing(plan: Targets, start: np.ndarray, heading: np.ndarray, horizon: int, dt: float) -> FixedPaths:
+    """The agents standing at the end of their route within HOLD_RADIUS of their spot, on the path the stop
+    edit gives every one of their samples (settling onto the spot from where they stand, then still): they
+    need no sampling, and the others' guidance sees where they really stand (a fifth of the whole 20 s
+    bench scene's samples, docs/results/trace_bench.md)."""
+    agents = plan.done & (plan.wait < 0) & (np.linalg.norm(start - plan.goal, axis=1) < HOLD_RADIUS)
+    rows = np.flatnonzero(agents)
+    pos, head = np.repeat(start[rows, None], horizon, 1), np.repeat(heading[rows, None], horizon, 1)
+    for r, i in enumerate(rows):
+        settle(pos[r], head[r], start[i], heading[i], plan.goal[i], -1, dt)
+    steps = np.diff(np.concatenate([start[rows, None], pos], 1), axis=1)
+    return FixedPaths(agents, pos, head, np.linalg.norm(steps, axis=-1) / dt)
 
 
 def executed_steps(duration: float, time: float, dt: float, horizon: int) -> int:

@@ -1,5 +1,5 @@
-"""Guided sampling: every agent x sample of a scene in one batched denoiser pass per step (in CHUNKS fixed
-blocks shared by a thread pool, so a seed gives the same plan on any thread count).
+"""Guided sampling: every agent x sample of a scene in one batched denoiser pass per step (in fixed blocks
+of the batch shared by a thread pool, so a seed gives the same plan on any thread count).
 
 Modes: "clean" (the reference default: gradient of J on the predicted clean trajectory, taken through
 the denoiser with respect to the noisy actions, applied to x0 before the posterior), "noisy" (gradient
@@ -7,6 +7,7 @@ at the posterior mean), "filter" (no gradients, only the choice of sample), "non
 Solvers (diffusion.Stepper): at the training schedule's K steps the reference's DDPM; below it, by default,
 DDIM with eta 0.5 and half the guidance step (FEW_STEPS; measured in docs/results/trace_sampler.md).
 A replan may start from the previous plan's samples instead of noise, in fewer steps (WarmStart; off by default).
+Agents with a FixedPaths path (the planner's: standing at the end of their route) are not sampled at all.
 """
 from __future__ import annotations
 
@@ -34,7 +35,10 @@ NOISY_SCALES = ("x0", "variance", "none")
 # the sampler below the training schedule's K steps (measured against the 100-step reference on the same
 # scenes, docs/results/trace_sampler.md): DDIM with half the DDPM noise, half the guidance step
 FEW_STEPS = {"solver": "ddim", "eta": 0.5, "guidance_scale": 0.5}
-CHUNKS = 4  # fixed blocks of the batch for the network passes: up to 4 threads, results independent of them
+# the network passes run on blocks of the batch, as many as its size gives (not the thread count: results are
+# independent of threads), a power of two up to MAX_BLOCKS (that many threads at most); blocks of ~200 rows
+# run ~15 % faster per row than blocks of 100 (docs/results/trace_bench.md)
+BLOCK_ROWS, MAX_BLOCKS = 200, 8
 SCENE_WIDE = ("agent_avoidance", "social_groups")  # losses that couple agents: one sample index per scene
 
 
@@ -142,6 +146,26 @@ class WarmStart:
 
 
 @dataclass
+class FixedPaths:
+    """Agents that are not sampled: each keeps one given path in every sample (the planner's agents standing
+    at the end of their route, whose every sample its stop edit replaces anyway). The guidance, `finalise`
+    and the choice see them on that path; the network runs only for the others."""
+    agents: np.ndarray  # (N,) bool
+    positions: np.ndarray  # (K, T, 2) world, K = agents.sum()
+    headings: np.ndarray  # (K, T)
+    speeds: np.ndarray  # (K, T)
+
+    def insert(self, sampled: Plans, start: torch.Tensor) -> Plans:
+        """The N agents' plans: the sampled agents' rows (N - K, S, T) with the fixed paths in every sample."""
+        s = sampled.positions.shape[1]
+        order = torch.from_numpy(np.argsort(np.argsort(self.agents, kind="stable"), kind="stable"))
+        fixed = lambda a: torch.as_tensor(a, dtype=sampled.positions.dtype)[:, None].expand(-1, s, *a.shape[1:])
+        both = lambda mine, given: torch.cat([mine, fixed(given)])[order]
+        return Plans(positions=both(sampled.positions, self.positions), headings=both(sampled.headings, self.headings),
+                     speeds=both(sampled.speeds, self.speeds), start=start, dt=sampled.dt)
+
+
+@dataclass
 class SampleResult:
     positions: np.ndarray  # (N, S, T, 2) world
     headings: np.ndarray  # (N, S, T)
@@ -174,23 +198,24 @@ def _unconditional(model: TraceModel, ctx: Context):
 def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequence[Objective],
            options: SamplerOptions, seed: int = 0, progress: Optional[Progress] = None,
            finalise: Optional[Callable[[Plans], Plans]] = None, workers: Optional[int] = None,
-           previous: Optional[WarmStart] = None, now: float = 0.0) -> SampleResult:
+           previous: Optional[WarmStart] = None, now: float = 0.0, fixed: Optional[FixedPaths] = None) -> SampleResult:
     """`finalise` edits the denoised plans before they are scored and chosen (the planner's stops at
     final waypoints), so the choice sees the motion that will be executed. With `options.warm_steps`, a
-    replan at time `now` starts from the `previous` plan (WarmStart), in fewer denoising steps.
+    replan at time `now` starts from the `previous` plan (WarmStart), in fewer denoising steps. The agents
+    of `fixed` are not sampled: they keep its paths.
 
     The same seed gives the same result on any number of threads: every torch op runs on one thread, and
-    the network's passes are split into CHUNKS fixed blocks of the batch that `workers` threads (default:
-    torch's thread count) share. With torch's own threading, float sums (GroupNorm's backward at least)
+    the network's passes are split into `blocks(rows)` fixed blocks of the batch that `workers` threads
+    (default: torch's thread count) share. With torch's own threading, float sums (GroupNorm's backward at least)
     were split by thread count: 1 and 2 threads gave plans mm apart, which
     the sample choice and replanning amplified to metres (docs/results/trace_sampler.md)."""
     workers = default_workers() if workers is None else workers
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        with ThreadPoolExecutor(max(1, min(workers, CHUNKS))) as pool:
+        with ThreadPoolExecutor(max(1, min(workers, MAX_BLOCKS))) as pool:
             return _sample(model, schedule, ctx, objectives, options, seed, ensure(progress), finalise, pool,
-                           previous, now)
+                           previous, now, fixed)
     finally:
         torch.set_num_threads(before)
 
@@ -200,15 +225,33 @@ def default_workers() -> int:
     They are plain threads that each run whole blocks (every op single-threaded), so a busy machine slows
     them in proportion instead of stalling torch's spin-waiting thread team (docs/results/trace_bench.md)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(torch.get_num_threads(), cores, CHUNKS))
+    return max(1, min(torch.get_num_threads(), cores, MAX_BLOCKS))
 
 
-def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise, pool, previous, now) -> SampleResult:
+def blocks(rows: int) -> int:
+    """How many blocks a batch of `rows` trajectories is split into for the network passes."""
+    return min(MAX_BLOCKS, 2 ** max(0, round(math.log2(max(rows, 1) / BLOCK_ROWS))))
+
+
+def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise, pool, previous, now, fixed) -> SampleResult:
     options.check()
     options = options.resolved(len(schedule.timesteps), schedule.train_steps)
     model.eval()
-    n, s, horizon, dt = len(ctx.speed0), options.samples, model.cfg.horizon, model.cfg.dt
+    s, horizon, dt = options.samples, model.cfg.horizon, model.cfg.dt
+    start = ctx.world_from_agent[:, :2]
+    if fixed is not None and fixed.agents.any():
+        sampled = torch.from_numpy(np.flatnonzero(~fixed.agents))
+        ctx = Context(*(t[sampled] for t in (ctx.ego_past, ctx.neigh_past, ctx.raster, ctx.speed0, ctx.world_from_agent)))
+        if previous is not None:
+            previous = WarmStart(previous.time, previous.headings[sampled.numpy()], previous.speeds[sampled.numpy()])
+    else:
+        fixed = None
+    n = len(ctx.speed0)
     gen = torch.Generator().manual_seed(seed)
+    if n == 0:  # everyone keeps a fixed path: nothing to denoise
+        none = Plans(positions=torch.zeros(0, s, horizon, 2), headings=torch.zeros(0, s, horizon),
+                     speeds=torch.zeros(0, s, horizon), start=start[:0], dt=dt)
+        return _finish(fixed.insert(none, start), objectives, options, finalise, s)
     with torch.no_grad():
         cond, feats = model.context(ctx.ego_past, ctx.neigh_past, ctx.raster)
         uncond = _unconditional(model, ctx) if options.w != 0 else None
@@ -218,7 +261,8 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
 
     cond, feats, speed0 = rep(cond), rep(feats), rep(ctx.speed0)
     inputs = [speed0, cond, feats] + ([rep(u) for u in uncond] if uncond is not None else [])
-    input_blocks = [t.tensor_split(CHUNKS) for t in inputs]
+    chunks = blocks(n * s)
+    input_blocks = [t.tensor_split(chunks) for t in inputs]
     guide = options.mode in ("clean", "noisy") and len(objectives) > 0
 
     def denoise(x_blocks, i, grad: bool) -> list[torch.Tensor]:
@@ -238,10 +282,11 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
     def through_denoiser(x_blocks, x0_blocks, grad_x0) -> torch.Tensor:
         """(d x0 / d x_t)^T grad_x0, block by block in parallel."""
         vjp = lambda xb, yb, gb: torch.autograd.grad(yb, xb, gb)[0]
-        return torch.cat(list(pool.map(vjp, x_blocks, x0_blocks, grad_x0.tensor_split(CHUNKS))))
+        return torch.cat(list(pool.map(vjp, x_blocks, x0_blocks, grad_x0.tensor_split(chunks))))
 
     def plans(actions):
-        return to_world(model.states(actions, speed0), ctx.world_from_agent, n, s, dt)
+        mine = to_world(model.states(actions, speed0), ctx.world_from_agent, n, s, dt)
+        return mine if fixed is None else fixed.insert(mine, start)
 
     x = torch.randn(n * s, horizon, 2, generator=gen)
     stepper = Stepper(schedule, options.solver, options.eta)
@@ -255,7 +300,7 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
     for k, i in enumerate(reversed(range(total))):
         clean = guide and options.mode == "clean" and i > 0
         through = clean and options.through_denoiser
-        x_blocks = [b.detach().requires_grad_(through) for b in x.tensor_split(CHUNKS)]
+        x_blocks = [b.detach().requires_grad_(through) for b in x.tensor_split(chunks)]
         x0_blocks = denoise(x_blocks, i, through)
         x0 = torch.cat([b.detach() for b in x0_blocks])
         if clean:  # the gradient of J on x0, taken through the denoiser w.r.t. x_t (or on x0 only), off x0
@@ -269,9 +314,15 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
                 mean = mean - options.noisy_factor * _noisy_scale(options.noisy_scale, stepper, std, i) * grad
         x = mean + std * torch.randn(x.shape, generator=gen) if i > 0 and std > 0 else mean
         progress.report((k + 1) / total, f"denoising step {k + 1}/{total}")
-
     with torch.no_grad():
-        final = unedited = plans(x)
+        return _finish(plans(x), objectives, options, finalise, s)
+
+
+def _finish(unedited: Plans, objectives, options: SamplerOptions, finalise, s: int) -> SampleResult:
+    """The denoised plans edited (`finalise`), scored and chosen from."""
+    n = len(unedited.start)
+    with torch.no_grad():
+        final = unedited
         if finalise is not None:
             final = finalise(final)
         losses = {**evaluate([o for o in objectives if not o.unedited], final),
