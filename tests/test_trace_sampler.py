@@ -12,7 +12,7 @@ from trace_pace_addon.trace.config import DiffusionConfig, ModelConfig
 from trace_pace_addon.trace.diffusion import Normaliser, Schedule, Stepper, cosine_alphas_cumprod
 from trace_pace_addon.trace.model import TraceModel
 from trace_pace_addon.trace import sampler as sampler_module
-from trace_pace_addon.trace.sampler import Context, FixedPaths, SamplerOptions, sample
+from trace_pace_addon.trace.sampler import Context, FixedPaths, SamplerOptions, WarmStart, sample
 
 ORCA_ADD = [-3.54, 0.004, -1.36, 0.002, 0.015, 0.0006]
 ORCA_DIV = [2.30, 0.46, 0.43, 0.19, 0.26, 0.18]
@@ -255,3 +255,23 @@ def test_fixed_agents_keep_their_path_are_not_denoised_and_the_guidance_sees_the
                           np.zeros((3, 52)))
     r = sample(model, sch, ctx, pull, opts, seed=0, fixed=everyone)
     assert rows == [] and np.allclose(r.positions, spot.numpy()) and r.chosen.shape == (3,)
+
+
+def test_a_warm_started_replan_with_fixed_agents_starts_the_others_from_their_own_samples():
+    model, ctx, sch = tiny_model(), context(n=3), Schedule(sample_steps=6)
+    model.denoiser = PassThrough()  # samples as varied as the noise, so "from its own samples" shows
+    opts = SamplerOptions(samples=4, steps=6, mode="filter", warm_steps=2)
+    first = sample(model, sch, ctx, [], opts, seed=0)
+    previous = WarmStart(0.0, first.headings, first.speeds)
+    standing = np.full((1, 52, 2), 3.0)
+    fixed = FixedPaths(np.array([False, True, False]), standing, np.zeros((1, 52)), np.zeros((1, 52)))
+    steps = []
+    forward = model.forward
+    model.forward = lambda x, *a: (steps.append(len(x)), forward(x, *a))[1]
+    warm = sample(model, sch, ctx, [], opts, seed=1, previous=previous, now=0.0, fixed=fixed)
+    assert steps == [8, 8] and warm.chosen.shape == (3,) and warm.positions.shape == (3, 4, 52, 2)
+    np.testing.assert_allclose(warm.positions[1], np.broadcast_to(standing, (4, 52, 2)))
+    # from their own previous samples: nearer to them than a replan from noise
+    cold = sample(model, sch, ctx, [], dataclasses.replace(opts, warm_steps=None), seed=1, fixed=fixed)
+    off = lambda r: np.abs(r.positions[[0, 2]] - first.positions[[0, 2]]).mean()
+    assert off(warm) < 0.5 * off(cold)

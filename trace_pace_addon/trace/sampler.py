@@ -238,7 +238,7 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
     options = options.resolved(len(schedule.timesteps), schedule.train_steps)
     model.eval()
     s, horizon, dt = options.samples, model.cfg.horizon, model.cfg.dt
-    start = ctx.world_from_agent[:, :2]
+    origin = ctx.world_from_agent[:, :2]  # every agent's current position
     if fixed is not None and fixed.agents.any():
         sampled = torch.from_numpy(np.flatnonzero(~fixed.agents))
         ctx = Context(*(t[sampled] for t in (ctx.ego_past, ctx.neigh_past, ctx.raster, ctx.speed0, ctx.world_from_agent)))
@@ -250,8 +250,8 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
     gen = torch.Generator().manual_seed(seed)
     if n == 0:  # everyone keeps a fixed path: nothing to denoise
         none = Plans(positions=torch.zeros(0, s, horizon, 2), headings=torch.zeros(0, s, horizon),
-                     speeds=torch.zeros(0, s, horizon), start=start[:0], dt=dt)
-        return _finish(fixed.insert(none, start), objectives, options, finalise, s)
+                     speeds=torch.zeros(0, s, horizon), start=origin[:0], dt=dt)
+        return _finish(fixed.insert(none, origin), objectives, options, finalise, s)
     with torch.no_grad():
         cond, feats = model.context(ctx.ego_past, ctx.neigh_past, ctx.raster)
         uncond = _unconditional(model, ctx) if options.w != 0 else None
@@ -286,7 +286,7 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
 
     def plans(actions):
         mine = to_world(model.states(actions, speed0), ctx.world_from_agent, n, s, dt)
-        return mine if fixed is None else fixed.insert(mine, start)
+        return mine if fixed is None else fixed.insert(mine, origin)
 
     x = torch.randn(n * s, horizon, 2, generator=gen)
     stepper = Stepper(schedule, options.solver, options.eta)
