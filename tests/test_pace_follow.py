@@ -103,3 +103,18 @@ def test_closed_loop_trace_replans_from_the_simulated_bodies():
     assert replans == {"trace: 2.0 / 6.0 s executed", "trace: 6.0 / 6.0 s executed"}
     fractions = [f for f, _ in messages]
     assert fractions == sorted(fractions) and fractions[-1] == 1.0
+
+
+def test_physics_gives_the_same_motion_on_any_thread_count():
+    """The policy's matrix products differ by ~1e-7 between 1 and 2 torch threads, and a closed loop of
+    bodies and replans grows that into different falls (the demo: 21 against 8 failed bodies of 100)."""
+    pos, head = _walk(n=6, steps=21)
+    threads, runs = torch.get_num_threads(), []
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            runs.append(follow_plans(pos, head, 0.1, [BodyShape()] * 6)["root_positions"])
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.get_num_threads() == threads
+    np.testing.assert_array_equal(runs[0], runs[1])

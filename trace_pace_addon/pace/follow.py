@@ -35,6 +35,7 @@ from ..motion.kinematic import animate, resample_motion
 from ..motion.skeleton import JOINT_NAMES, forward_kinematics, quat_nlerp
 from ..progress import Progress, ensure
 from ..terrain import Heightfield
+from ..threads import one_thread
 from .env import Tracker, heading_of_root
 from .humanoid import CONTROL_HZ, hinge_quaternions, pelvis_quaternion
 from .reference import PLAN_DT, bank_from_motion
@@ -173,14 +174,15 @@ class PhysicsSim:
         root, quats = np.zeros((n, frames + 1, 3)), np.zeros((n, frames + 1, 24, 4))
         root_q, feet = np.zeros((n, frames + 1, 4)), np.zeros((n, frames + 1, 4), bool)
         root[:, 0], quats[:, 0], root_q[:, 0] = self.pose()
-        for f in range(1, frames + 1):
-            tr.advance(self.controller(tr))
-            root[:, f], quats[:, f], root_q[:, f] = self.pose()
-            self.time += 1.0 / CONTROL_HZ
-            self._account(tr, root[:, f])
-            feet[:, f] = self._last_contacts.feet
-            if f % 15 == 1:
-                progress.report((f - 1) / frames, f"physics {self.time:.1f} s")
+        with one_thread():  # the controller's actions the same on any thread count (threads.py)
+            for f in range(1, frames + 1):
+                tr.advance(self.controller(tr))
+                root[:, f], quats[:, f], root_q[:, f] = self.pose()
+                self.time += 1.0 / CONTROL_HZ
+                self._account(tr, root[:, f])
+                feet[:, f] = self._last_contacts.feet
+                if f % 15 == 1:
+                    progress.report((f - 1) / frames, f"physics {self.time:.1f} s")
         feet[:, 0] = feet[:, min(1, frames)]
         progress.report(1.0, f"physics {self.time:.1f} s")
         return {"root": root, "quats": quats, "root_quat": root_q, "feet": feet}

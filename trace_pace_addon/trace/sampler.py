@@ -23,6 +23,7 @@ import torch
 
 from ..errors import PipelineError
 from ..progress import Progress, ensure
+from ..threads import one_thread
 from .dataset import NO_MAP_FILL
 from .diffusion import SOLVERS, Schedule, Stepper, classifier_free
 from .guidance import Objective, Plans, evaluate, total_loss
@@ -210,14 +211,9 @@ def sample(model: TraceModel, schedule: Schedule, ctx: Context, objectives: Sequ
     were split by thread count: 1 and 2 threads gave plans mm apart, which
     the sample choice and replanning amplified to metres (docs/results/trace_sampler.md)."""
     workers = default_workers() if workers is None else workers
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with ThreadPoolExecutor(max(1, min(workers, MAX_BLOCKS))) as pool:
-            return _sample(model, schedule, ctx, objectives, options, seed, ensure(progress), finalise, pool,
-                           previous, now, fixed)
-    finally:
-        torch.set_num_threads(before)
+    with one_thread(), ThreadPoolExecutor(max(1, min(workers, MAX_BLOCKS))) as pool:
+        return _sample(model, schedule, ctx, objectives, options, seed, ensure(progress), finalise, pool,
+                       previous, now, fixed)
 
 
 def default_workers() -> int:
