@@ -13,8 +13,9 @@ settings.motion = 'kinematic'
 assert "--clearance" not in job_args(), seen[-1]
 settings.motion = 'physics'
 args = job_args()
-assert abs(settings.physics_clearance - 0.45) < 1e-6, settings.physics_clearance
-assert worker.build_parser().parse_args(args).clearance == 0.45, args
+from bl_ext.user_default.trace_pace.trace_pace_addon.clearance import PHYSICS_CLEARANCE
+assert abs(settings.physics_clearance - PHYSICS_CLEARANCE) < 1e-6, settings.physics_clearance  # the engine's
+assert abs(worker.build_parser().parse_args(args).clearance - PHYSICS_CLEARANCE) < 1e-6, args
 settings.physics_clearance = 0.0
 assert worker.build_parser().parse_args(job_args()).clearance == 0.0, seen[-1]
 # the speed cap: on by default (the engine's default, the tracker's training speed), off sends 0

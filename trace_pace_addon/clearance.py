@@ -3,8 +3,10 @@
 A scene's agents are discs (`Body.radius`, 0.3 m by default), and planners keep those discs apart. The
 physics humanoids are wider than that once they walk: with their arm swing, capsule bodies touched with
 more than 50 N wherever plans passed 0.6-0.8 m apart (10th / 50th / 90th percentile of the pelvis distance
-at a hit 0.58 / 0.63 / 0.82 m, docs/results/pacer.md). So for physics the planners see every disc widened
-to `PHYSICS_CLEARANCE` (`with_clearance`); the scene itself, its collision counts included, is unchanged.
+at a hit 0.58 / 0.63 / 0.82 m, docs/results/pacer.md), and with plans 0.9 m apart their strides still
+reach into each other's (pelvises 0.9-1.3 m apart at a hit). So for physics the planners see every disc
+widened to `PHYSICS_CLEARANCE` (`with_clearance`); the scene itself, its collision counts included, is
+unchanged.
 """
 from __future__ import annotations
 
@@ -19,9 +21,9 @@ from .progress import Progress
 from .scene import CrowdScene
 
 # ORCA plans followed by the physics tracker (eval pacer, 30 agents): fail in terrain / obstacles / crowd
-# 0.47 / 0.60 / 0.97 with 0.3 m discs, 0.27 / 0.13 / 0.23 with 0.45 m; 0.5 m empties the crowd's fails
-# but leaves 1 m between centres, more than dense authored scenes give.
-PHYSICS_CLEARANCE = 0.45
+# 0.47 / 0.60 / 0.97 with 0.3 m discs, 0.23 / 0.17 / 0.22 with 0.45 m and 0.23 / 0.10 / 0.07 with 0.5 m
+# (2 scenes); the demo over seeds 0-9: 21 failed bodies of 100 with 0.45 m, 11 with 0.5 m (system.md)
+PHYSICS_CLEARANCE = 0.5
 
 
 def widened(scene: CrowdScene, clearance: float) -> CrowdScene:
