@@ -696,8 +696,13 @@ def standing(plan: Targets, start: np.ndarray, heading: np.ndarray, horizon: int
     pos, head = np.repeat(start[rows, None], horizon, 1), np.repeat(heading[rows, None], horizon, 1)
     for r, i in enumerate(rows):
         settle(pos[r], head[r], start[i], heading[i], plan.goal[i], -1, dt)
-    steps = np.diff(np.concatenate([start[rows, None], pos], 1), axis=1)
-    return FixedPaths(agents, pos, head, np.linalg.norm(steps, axis=-1) / dt)
+    return FixedPaths(agents, pos, head, path_speeds(start[rows], pos, dt))
+
+
+def path_speeds(start: np.ndarray, pos: np.ndarray, dt: float) -> np.ndarray:
+    """(..., T) speeds along paths (..., T, 2) walked from `start` (..., 2)."""
+    first = np.broadcast_to(start[..., None, :], pos.shape[:-2] + (1, 2))
+    return np.linalg.norm(np.diff(np.concatenate([first, pos], -2), axis=-2), axis=-1) / dt
 
 
 def executed_steps(duration: float, time: float, dt: float, horizon: int) -> int:
@@ -864,8 +869,7 @@ class Stops:
         changed = ~np.all(pos == original, axis=(-1, -2))  # (N, S)
         speeds = plans.speeds.numpy().copy()
         if changed.any():
-            steps = np.diff(np.concatenate([np.broadcast_to(self.start[:, None, None], (n, s, 1, 2)), pos], 2), axis=2)
-            speeds = np.where(changed[..., None], np.linalg.norm(steps, axis=-1) / self.dt, speeds)
+            speeds = np.where(changed[..., None], path_speeds(self.start[:, None], pos, self.dt), speeds)
         as_tensor = lambda a: torch.as_tensor(a, dtype=plans.positions.dtype)
         return G.Plans(positions=as_tensor(pos), headings=as_tensor(head), speeds=as_tensor(speeds),
                        start=plans.start, dt=plans.dt)

@@ -311,7 +311,8 @@ def _sample(model, schedule, ctx, objectives, options, seed, progress, finalise,
         x = mean + std * torch.randn(x.shape, generator=gen) if i > 0 and std > 0 else mean
         progress.report((k + 1) / total, f"denoising step {k + 1}/{total}")
     with torch.no_grad():
-        return _finish(plans(x), objectives, options, finalise, s)
+        unedited = plans(x)
+    return _finish(unedited, objectives, options, finalise, s)
 
 
 def _finish(unedited: Plans, objectives, options: SamplerOptions, finalise, s: int) -> SampleResult:
