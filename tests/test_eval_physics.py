@@ -13,7 +13,18 @@ def test_eval_pacer_reports_grazes_and_the_judges_reward():
     row = rows[0]
     assert 0.0 <= row["touched"] <= row["grazed"] <= 1.0 and np.isfinite(row["discrim"])
     text = pacer.table(rows, options, "eval pacer")
+    assert row["touched_obstacle"] == 0.0 and row["touched_agent"] == row["touched"]  # the crowd has no obstacles
+    assert f"{row['touched']:.3f} ({row['touched_obstacle']:.3f} / {row['touched_agent']:.3f})" in text
     assert "| grazed |" in text and f"{row['discrim']:.3f} (2.320)" in text
+
+
+def test_contacts_are_split_into_obstacle_and_agent_contacts():
+    extras = {"physics_fell": np.zeros(4, bool),
+              "physics_event_agent": np.array([0, 1, 1, 2, 2], np.int32),
+              "physics_event_kind": np.array([2, 3, 3, 2, 3], np.int8)}  # obstacle, agent x2, obstacle + agent
+    hit = pacer.contacts_by_kind(extras)
+    assert hit["hit_obstacle"].tolist() == [True, False, True, False]
+    assert hit["hit_agent"].tolist() == [False, True, True, False]
 
 
 def test_eval_settings_take_the_planners_clearance():

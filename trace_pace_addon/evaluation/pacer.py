@@ -182,15 +182,24 @@ def upright_style(extras: dict, motion: dict, judge: StyleScore) -> dict:
     return {"discrim": judge.reward(motion, until), "upright": float(until.sum() / (frames * len(until)))}
 
 
+def contacts_by_kind(extras: dict) -> dict[str, np.ndarray]:
+    """(N,) per agent: has it an obstacle contact ("hit_obstacle") / an agent contact ("hit_agent") event."""
+    hit = {kind: np.zeros(len(extras["physics_fell"]), bool) for kind in ("hit_obstacle", "hit_agent")}
+    for kind, agents in hit.items():
+        agents[extras["physics_event_agent"][extras["physics_event_kind"] == EVENT_KINDS.index(kind)]] = True
+    return hit
+
+
 def physics_measures(extras: dict, motion: dict, mocap: np.ndarray, judge: StyleScore) -> dict:
     """Fail rate and its parts, style measures and assist of one rollout, from its `physics_*` extras."""
-    touched = np.zeros(len(extras["physics_fell"]), bool)
-    contact = np.isin(extras["physics_event_kind"], [EVENT_KINDS.index("hit_obstacle"), EVENT_KINDS.index("hit_agent")])
-    touched[extras["physics_event_agent"][contact]] = True
+    hit = contacts_by_kind(extras)
+    touched = hit["hit_obstacle"] | hit["hit_agent"]
     fell, lost = extras["physics_fell"], extras["physics_lost"]
     skating, joint = style_measures(motion, motion["foot_contacts"], mocap)
-    return {**upright_style(extras, motion, judge),"fail": float(np.mean(fell | lost | touched)), "fell": float(np.mean(fell)), "lost": float(np.mean(lost)),
-            "touched": float(np.mean(touched)), "grazed": float(np.mean(extras["physics_contact_force_max"] > 0)),
+    return {**upright_style(extras, motion, judge), "fail": float(np.mean(fell | lost | touched)),
+            "fell": float(np.mean(fell)), "lost": float(np.mean(lost)), "touched": float(np.mean(touched)),
+            "touched_obstacle": float(np.mean(hit["hit_obstacle"])), "touched_agent": float(np.mean(hit["hit_agent"])),
+            "grazed": float(np.mean(extras["physics_contact_force_max"] > 0)),
             "skating": skating, "joint_speed": joint,
             "assist_mean": float(np.mean(extras["physics_assist_force_mean"])),
             "assist_max": float(np.max(extras["physics_assist_force_max"]))}
@@ -258,6 +267,9 @@ def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
     def f(r, key, digits=3):
         return f"{r[key]:.{digits}f}" if key in r else "-"
 
+    def touched(r):
+        return f"{r['touched']:.3f} ({r['touched_obstacle']:.3f} / {r['touched_agent']:.3f})" if "touched" in r else "-"
+
     lines = [
         "# PACER evaluation (the paper's Table 3 settings)", "",
         f"Command: `{command}`", "",
@@ -265,13 +277,14 @@ def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
         f"{options.seconds:g} s each, seed {options.seed}, agent discs {options.radius:g} m, planned as "
         f"discs of {max(options.radius, options.clearance):g} m (clearance.py), {cap_words(options)}. Fail = fell, or pelvis 0.5 m off its reference, or touched "
         "an obstacle or another agent with more than 50 N (the paper's definition, PACER's contact threshold); its "
-        "parts are given, and 'grazed' counts agents that touched at all. Following error: mean pelvis "
+        "parts are given (an agent that touched both an obstacle and another agent counts once in 'touched' and in each of its "
+        "parts), and 'grazed' counts agents that touched at all. Following error: mean pelvis "
         "distance from the plan (m). Skating: horizontal speed of a planted foot (cm per 30 Hz frame). Joint speed: "
         "mean over joints of |mean angular speed - the mocap clips'| (rad/s). Assist: root-assist force (N); the "
         "target is zero. Discrim: mean AMP reward -2 log(1 - D), over each body's motion before its first fall, of our style judge (pace/style.py), trained on "
         "mocap against the bundled tracker's walking: higher is more mocap-like; its scale is not the paper's "
         f"discriminator's. {judge_line(options)}", "",
-        "| setting | plans | motion | fail (paper) | fell | lost | touched > 50 N | grazed | follow err (paper) | "
+        "| setting | plans | motion | fail (paper) | fell | lost | touched > 50 N (obstacle / agent) | grazed | follow err (paper) | "
         "skating | joint speed | assist mean / max N | discrim (paper) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -282,6 +295,6 @@ def table(rows: list[dict], options: PacerEvalOptions, command: str) -> str:
         pd = f"{f(r, 'discrim')}" + (f" ({paper[2]:.3f})" if paper else "")
         assist = f"{r['assist_mean']:.0f} / {r['assist_max']:.0f}" if "assist_mean" in r else "-"
         lines.append(f"| {r['setting']} | {r['plans']} | {r['motion']} | {f(r, 'fail')}{pf} | {f(r, 'fell')} | "
-                     f"{f(r, 'lost')} | {f(r, 'touched')} | {f(r, 'grazed')} | {f(r, 'follow')}{pe} | {f(r, 'skating', 2)} | "
+                     f"{f(r, 'lost')} | {touched(r)} | {f(r, 'grazed')} | {f(r, 'follow')}{pe} | {f(r, 'skating', 2)} | "
                      f"{f(r, 'joint_speed', 2)} | {assist} | {pd} |")
     return "\n".join(lines) + "\n"

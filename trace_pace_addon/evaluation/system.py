@@ -101,12 +101,13 @@ def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> 
         "trace_none: unguided TRACE; trace: waypoint guidance plus the setting's guidance (terrain: waypoints only; "
         "obstacles: obstacle avoidance; crowd: agent avoidance); trace_value: the same plus the tracker's task "
         "value (pace/value.py). Fail = fell, or pelvis 0.5 m off its reference, or touched an obstacle or another "
-        "agent with more than 50 N (PACER's contact threshold); 'grazed' counts any touch. Following error: mean pelvis distance from the kinematic reference of the plan being followed (m). "
+        "agent with more than 50 N (PACER's contact threshold), split into obstacle and agent contacts (an agent may "
+        "count in both); 'grazed' counts any touch. Following error: mean pelvis distance from the kinematic reference of the plan being followed (m). "
         "Waypoint error: final position to the last waypoint (m). Paper numbers in brackets; the paper's TRACE row "
         "of Table 3 and the 'no' row of Table 4 differ for obstacles and crowd (0.063 / 0.220, 0.013 / 0.063 fail); "
         "Table 3's is shown for trace, Table 4's 'yes' for trace_value. Discrim: mean AMP reward, over each body's motion before its first fall, of our style "
         f"judge (pace/style.py; its scale is not the paper's discriminator's). {judge_line(options)}", "",
-        "| setting | plans | fail (paper) | fell | lost | touched > 50 N | grazed | follow err (paper) | "
+        "| setting | plans | fail (paper) | fell | lost | touched > 50 N (obstacle / agent) | grazed | follow err (paper) | "
         "waypoint err (paper) | skating | joint speed | assist mean / max N | discrim (paper) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
@@ -117,7 +118,7 @@ def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> 
         pw = f" ({paper[2]:.3f})" if paper and paper[2] is not None else ""
         pd = f" ({paper[3]:.3f})" if paper else ""
         lines.append(f"| {r['setting']} | {r['plans']} | {r['fail']:.3f}{pf} | {r['fell']:.3f} | {r['lost']:.3f} | "
-                     f"{r['touched']:.3f} | {r['grazed']:.3f} | {r['follow']:.3f}{pe} | {r['waypoint']:.2f}{pw} | "
+                     f"{r['touched']:.3f} ({r['touched_obstacle']:.3f} / {r['touched_agent']:.3f}) | {r['grazed']:.3f} | {r['follow']:.3f}{pe} | {r['waypoint']:.2f}{pw} | "
                      f"{r['skating']:.2f} | {r['joint_speed']:.2f} | {r['assist_mean']:.0f} / {r['assist_max']:.0f} | "
                      f"{r['discrim']:.3f}{pd} |")
     return "\n".join(lines) + "\n"
