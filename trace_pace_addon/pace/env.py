@@ -71,7 +71,16 @@ class EnvConfig:
     terrain_tiles: int = 0  # 0: flat ground; else a terrains.training_terrain of this many tiles a side
     assist_cap_scales: bool = False  # the assist's force cap shrinks with its level (Tracker)
     style_features: bool = False  # step() reports each body's AMP frame features (amp.py)
+    # 0: every body alone, blind to the others; k > 0: crowds of k bodies on flat ground, walking ORCA plans
+    # across one another (reference.crowd_paths) with their bodies colliding; a contact above 50 N with
+    # another body ends the episode, as PACER's termination does
+    crowd: int = 0
     seed: int = 0
+
+    def check(self) -> None:
+        if self.crowd and (self.num_envs % self.crowd or self.terrain_tiles):
+            raise ValueError(f"crowd: {self.crowd} must divide num_envs ({self.num_envs}), on flat ground "
+                             f"(terrain_tiles 0, not {self.terrain_tiles})")
 
 
 class Tracker:
@@ -198,16 +207,19 @@ class TrackingEnv(Tracker):
     terminated, truncated, info), with automatic resets at a random frame of a random clip of the body."""
 
     def __init__(self, config: EnvConfig):
+        config.check()
         self.config = config
         self.rng = np.random.default_rng(config.seed)
         shapes = random_shapes(self.rng, config.num_envs)
         terrain = training_terrain(self.rng, config.terrain_tiles) if config.terrain_tiles else None
         self.shapes = shapes
-        world = build_world(shapes, heightfield=terrain, collide_agents=False)
+        spread = np.c_[np.arange(config.num_envs) * 2.0, np.zeros((config.num_envs, 2))]  # apart until placed
+        world = build_world(shapes, spread, heightfield=terrain, collide_agents=config.crowd > 0)
         self.world = world
         super().__init__(world, self._make_bank(), shapes, assist=1.0, cap_scales=config.assist_cap_scales)
         self.clips_of = [np.flatnonzero(self.bank.owner == k) for k in range(config.num_envs)]
         self.age = np.zeros(config.num_envs, int)
+        self.crowd_clip = np.zeros(config.num_envs // max(config.crowd, 1), int)  # each crowd's scene
 
     def _make_bank(self) -> ReferenceBank:
         c = self.config
@@ -217,30 +229,51 @@ class TrackingEnv(Tracker):
             half = c.terrain_tiles * TILE / 2 - TILE
             starts = self.rng.uniform(-half, half, (len(self.shapes), 2))
         return make_bank(self.shapes, c.clips_per_body, self.rng, c.clip_seconds, c.max_speed,
-                         height_at=hf.height_at if c.terrain_tiles else None, starts=starts)
+                         height_at=hf.height_at if c.terrain_tiles else None, starts=starts, crowd=c.crowd)
 
     def refresh_clips(self) -> None:
         """New random paths for the same bodies."""
         self.bank = self._make_bank()
 
     def _reset_envs(self, envs: np.ndarray) -> None:
+        if self.config.crowd:
+            return self._reset_crowds(envs)
         clips = [self.rng.choice(self.clips_of[k]) for k in envs]
         frames = [int(self.rng.integers(0, self.bank.frames - 30)) for _ in envs]
         self.age[envs] = 0
         self.place(envs, clips, frames)
 
+    def _reset_crowds(self, envs: np.ndarray) -> None:
+        """Crowds whose clip ended start a new scene at a random frame together; a body that failed while
+        its crowd walks on goes back into its reference at the crowd's frame, so a crowd stays in step."""
+        k = self.config.crowd
+        ended = np.unique(envs[self.frame[envs] >= self.bank.frames - 1] // k)
+        self.crowd_clip[ended] = self.rng.integers(0, self.config.clips_per_body, len(ended))
+        start = {int(g): int(self.rng.integers(0, self.bank.frames - 30)) for g in ended}
+        members = np.unique(np.concatenate([envs, (ended[:, None] * k + np.arange(k)).ravel()])).astype(int)
+        groups = members // k
+        frames = [start.get(int(g), int(self.frame[m])) for m, g in zip(members, groups)]
+        clips = [self.clips_of[m][self.crowd_clip[g]] for m, g in zip(members, groups)]
+        self.age[members] = 0
+        self.place(members, clips, frames)
+
     def reset(self) -> np.ndarray:
+        self.frame[:] = self.bank.frames - 1  # every crowd starts a new scene
         self._reset_envs(np.arange(self.config.num_envs))
         return self.observe()
 
     def step(self, actions: np.ndarray):
         self.advance(actions)
         self.age += 1
-        fell = self.world.contacts().fallen | self.collapsed()
+        contacts = self.world.contacts()
+        fell = contacts.fallen | self.collapsed()
         reward, far = self._reward(fell)
-        terminated = fell | far
+        hit = contacts.agent if self.config.crowd else np.zeros_like(fell)
+        terminated = fell | far | hit
         truncated = ~terminated & ((self.frame >= self.bank.frames - 1) | (self.age >= MAX_EPISODE))
-        info = {"assist_force": self.last_assist_force.copy(), "fell": fell, "far": far}
+        if self.config.crowd:  # a crowd's clip ends for all its bodies at once, failed or not
+            truncated = (self.frame >= self.bank.frames - 1) & ~terminated
+        info = {"assist_force": self.last_assist_force.copy(), "fell": fell, "far": far, "hit_agent": hit}
         if self.config.style_features:  # the frame this step ended in, before any reset replaces it
             info["style_frame"] = self.pose_features()
         done = terminated | truncated

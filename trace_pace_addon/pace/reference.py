@@ -18,6 +18,7 @@ from ..motion.skeleton import quat_conj, quat_mul, quat_to_axis_angle
 from .humanoid import CONTROL_HZ, hinge_angles, root_quaternion
 
 PLAN_DT = 0.1
+CROWD_SPACING = 30.0  # m between the centres of training crowds: far enough that crowds never meet
 
 
 def random_paths(rng: np.random.Generator, count: int, seconds: float = 10.0, max_speed: float = 3.0,
@@ -48,6 +49,32 @@ def random_paths(rng: np.random.Generator, count: int, seconds: float = 10.0, ma
         head[:, t] = head[:, t - 1] + turn * PLAN_DT * np.minimum(speed / 0.5, 1.0)
         pos[:, t] = pos[:, t - 1] + speed[:, None] * PLAN_DT * np.stack([np.cos(head[:, t]), np.sin(head[:, t])], -1)
     return pos, head
+
+
+def crowd_paths(rng: np.random.Generator, count: int, seconds: float = 10.0, centre=(0.0, 0.0),
+                half: float = 3.5, clearance: float = 0.5, max_speed: float = 1.8) -> tuple[np.ndarray, np.ndarray]:
+    """(count, T, 2) positions and (count, T) headings at 10 Hz: ORCA plans of `count` agents that start
+    1.2 m apart in a square of side 2 `half` round `centre` and cross it to the far side, discs of
+    `clearance` (the planning clearance for physics, clearance.py), so that bodies pass one another as
+    closely as the product's plans let them."""
+    from ..orca import plan_orca
+    from ..scene import CrowdScene
+
+    starts: list[np.ndarray] = []
+    while len(starts) < count:
+        p = rng.uniform(-half, half, 2)
+        if all(np.linalg.norm(p - q) > 1.2 for q in starts):
+            starts.append(p)
+    c = np.asarray(centre, float)
+    agents = []
+    for i, p in enumerate(starts):
+        goal = -p * rng.uniform(1.0, 1.6) + rng.uniform(-1.5, 1.5, 2)
+        agents.append({"id": f"a{i}", "position": (c + p).tolist(), "heading": float(rng.uniform(-np.pi, np.pi)),
+                       "speed": float(rng.uniform(0.8, max_speed)), "waypoints": [{"position": (c + goal).tolist()}],
+                       "body": {"radius": clearance}})
+    scene = CrowdScene.from_dict({"version": 1, "duration": seconds, "fps": 30, "seed": int(rng.integers(1 << 30)),
+                                  "agents": agents})
+    return plan_orca(scene)
 
 
 def random_shapes(rng: np.random.Generator, count: int) -> list[BodyShape]:
@@ -98,16 +125,29 @@ def _angular_velocity_body(q: np.ndarray, dt: float) -> np.ndarray:
 
 def make_bank(shapes: Sequence[BodyShape], clips_per_body: int, rng: np.random.Generator, seconds: float = 10.0,
               max_speed: float = 3.0, height_at: Optional[Callable] = None,
-              starts: Optional[np.ndarray] = None) -> ReferenceBank:
-    """Random paths for every body, animated with the body's own proportions (motion matching + foot IK)."""
+              starts: Optional[np.ndarray] = None, crowd: int = 0) -> ReferenceBank:
+    """Random paths for every body, animated with the body's own proportions (motion matching + foot IK).
+
+    `crowd` > 0: the bodies in crowds of that many (bodies k * crowd ... (k + 1) * crowd - 1), each crowd's
+    clip j being one `crowd_paths` scene walked together, round its own centre CROWD_SPACING apart; body
+    b's clip j is then bank clip b * clips_per_body + j, as without crowds."""
     owner = np.repeat(np.arange(len(shapes)), clips_per_body)
     start = np.zeros((len(shapes), 2)) if starts is None else np.asarray(starts, float)
-    paths, heads = [], []
-    for b in range(len(shapes)):
-        p, h = random_paths(rng, clips_per_body, seconds, max_speed, start=start[b])
-        paths.append(p)
-        heads.append(h)
-    paths, heads = np.concatenate(paths), np.concatenate(heads)
+    if crowd:
+        paths = np.zeros((len(shapes), clips_per_body, int(round(seconds / PLAN_DT)) + 1, 2))
+        heads = np.zeros(paths.shape[:-1])
+        for g in range(len(shapes) // crowd):
+            members = slice(g * crowd, (g + 1) * crowd)
+            for j in range(clips_per_body):
+                paths[members, j], heads[members, j] = crowd_paths(rng, crowd, seconds, centre=(g * CROWD_SPACING, 0.0))
+        paths, heads = paths.reshape(-1, *paths.shape[2:]), heads.reshape(-1, heads.shape[-1])
+    else:
+        paths, heads = [], []
+        for b in range(len(shapes)):
+            p, h = random_paths(rng, clips_per_body, seconds, max_speed, start=start[b])
+            paths.append(p)
+            heads.append(h)
+        paths, heads = np.concatenate(paths), np.concatenate(heads)
     motion = animate(paths, heads, PLAN_DT, [shapes[b] for b in owner], height_at=height_at, fps=CONTROL_HZ,
                      seed=int(rng.integers(1 << 31)))
     return bank_from_motion(motion, owner, paths)

@@ -39,6 +39,10 @@ class TrainConfig:
     clips_per_body: int = 8
     max_speed: float = 2.0
     terrain_tiles: int = 0  # 0: flat; else tiles a side of procedural terrain (pace/terrains.py)
+    # the first `crowd_workers` workers train crowds of `crowd` bodies on flat ground (env.EnvConfig.crowd),
+    # the others alone on `terrain_tiles`
+    crowd: int = 0
+    crowd_workers: int = 0
     refresh_clips_every: int = 100  # epochs: new random paths so the tracker does not learn a fixed set
     steps_per_epoch: int = 32
     update_epochs: int = 5
@@ -128,15 +132,21 @@ class Processes:
             p.join(timeout=5)
 
 
+def worker_env(config: TrainConfig, worker: int, seed: int) -> EnvConfig:
+    """Worker `worker`'s environment: a crowd on flat ground for the first `crowd_workers`, else alone."""
+    crowd = config.crowd if worker < config.crowd_workers else 0
+    env = EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body, max_speed=config.max_speed,
+                    terrain_tiles=0 if crowd else config.terrain_tiles, assist_cap_scales=config.assist_cap_scales,
+                    style_features=config.style_weight > 0, crowd=crowd, seed=seed * 1000 + worker)
+    env.check()
+    return env
+
+
 class WorkerPool(Processes):
     """Several TrackingEnvs in processes, seen as one batch."""
 
     def __init__(self, config: TrainConfig, seed: int):
-        super().__init__(_worker, [(EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
-                                              max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
-                                              assist_cap_scales=config.assist_cap_scales,
-                                              style_features=config.style_weight > 0, seed=seed * 1000 + w),)
-                                    for w in range(config.workers)])
+        super().__init__(_worker, [(worker_env(config, w, seed),) for w in range(config.workers)])
 
     def reset(self) -> np.ndarray:
         return np.concatenate(self._all("reset"))
