@@ -1,10 +1,12 @@
 """Crowd training worlds: ORCA-planned clips walked together, bodies that collide, contacts that end episodes."""
+import csv
+
 import numpy as np
 import pytest
 
 from trace_pace_addon.pace.env import EnvConfig, TrackingEnv
 from trace_pace_addon.pace.reference import CROWD_SPACING, crowd_paths
-from trace_pace_addon.pace.train import TrainConfig, worker_env
+from trace_pace_addon.pace.train import TrainConfig, train, worker_env
 
 
 def test_crowd_paths_cross_the_square_at_the_planning_clearance():
@@ -63,3 +65,12 @@ def test_crowd_workers_train_on_flat_ground_and_bad_crowds_are_refused():
     assert (first.crowd, first.terrain_tiles) == (8, 0) and (second.crowd, second.terrain_tiles) == (0, 6)
     with pytest.raises(ValueError, match="crowd: 5 must divide num_envs"):
         worker_env(TrainConfig(envs_per_worker=16, crowd=5, crowd_workers=1), 0, 0)
+
+
+def test_a_tiny_run_with_a_crowd_worker_logs_its_body_contacts(tmp_path):
+    config = TrainConfig(workers=2, envs_per_worker=2, clips_per_body=1, steps_per_epoch=4, minibatches=2,
+                         update_epochs=1, hidden=[32, 32], total_samples=2 * 4 * 4, crowd=2, crowd_workers=1,
+                         terrain_tiles=2, checkpoint_minutes=100)
+    train(config, tmp_path)
+    rows = list(csv.DictReader((tmp_path / "progress.csv").open()))
+    assert len(rows) == 2 and all(float(r["body_contacts_per_10s"]) >= 0 for r in rows)  # logged, not blank

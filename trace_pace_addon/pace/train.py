@@ -156,12 +156,13 @@ class WorkerPool(Processes):
         obs, reward, term, trunc = (np.concatenate([p[i] for p in parts]) for i in range(4))
         final = [p[4].get("final_obs", np.zeros((0, obs.shape[1]), np.float32)) for p in parts]
         assist = np.concatenate([p[4]["assist_force"] for p in parts])
+        hits = np.concatenate([p[4]["hit_agent"] for p in parts])
         style = None
         if "style_frame" in parts[0][4]:  # each body's new frame, and the first frames of restarted ones
             style = (np.concatenate([p[4]["style_frame"] for p in parts]),
                      np.concatenate([p[4].get("style_restart", np.zeros((0, p[4]["style_frame"].shape[1]),
                                                                           np.float32)) for p in parts]))
-        return obs, reward, term, trunc, np.concatenate(final), assist, style
+        return obs, reward, term, trunc, np.concatenate(final), assist, style, hits
 
     def pose_features(self) -> np.ndarray:
         return np.concatenate(self._all("pose_features"))
@@ -316,7 +317,7 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
                 break
             epoch_start = time.time()
             buf_obs, buf_act, buf_logp, buf_rew, buf_done, buf_val = [], [], [], [], [], []
-            falls = 0
+            falls = hits = 0
             forces, style_rewards = [], []
             for _ in range(config.steps_per_epoch):
                 with torch.no_grad():
@@ -324,7 +325,7 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
                     action = dist.sample()
                     buf_logp.append(dist.log_prob(action).sum(-1))
                     buf_val.append(policy.value(obs))
-                next_obs, reward, term, trunc, final_obs, assist_force, frames = pool.step(action.numpy())
+                next_obs, reward, term, trunc, final_obs, assist_force, frames, hit = pool.step(action.numpy())
                 if style is not None:
                     r_style = style.step(frames[0])
                     style.restart(frames[1], np.flatnonzero(term | trunc))
@@ -342,6 +343,7 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
                 buf_rew.append(reward)
                 buf_done.append(torch.from_numpy((term | trunc).astype(np.float32)))
                 falls += int(term.sum())
+                hits += int(hit.sum())
                 forces.append(assist_force)
                 obs = torch.from_numpy(next_obs)
             with torch.no_grad():
@@ -357,6 +359,8 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
             judged = round(style.update()["policy_judged_mocap"], 3) if style is not None else ""
 
             samples = config.steps_per_epoch * num_envs
+            crowd_samples = config.steps_per_epoch * config.envs_per_worker * min(config.crowd_workers, config.workers) \
+                if config.crowd else 0
             state["epoch"] += 1
             state["samples"] += samples
             state["seconds"] = base_seconds + time.time() - started
@@ -373,12 +377,14 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
                           round(float(forces.mean()), 1), round(float(forces.max()), 1), round(stats["kl"], 5),
                           f"{stats['lr']:.2e}", round(stats["value_loss"], 4),
                           round(samples / (time.time() - epoch_start)), round(stats["symmetry"], 5),
-                          round(float(np.mean(style_rewards)), 4) if style_rewards else "", judged])
+                          round(float(np.mean(style_rewards)), 4) if style_rewards else "", judged,
+                          round(hits / crowd_samples * 300.0, 3) if crowd_samples else ""])
             log_file.flush()
             if state["epoch"] % 10 == 0:
                 print(f"epoch {state['epoch']} samples {state['samples']:,} reward {torch.stack(buf_rew).mean():.3f} "
                       f"falls/10s {fall_rate:.2f} assist {state['assist']:.3f} force {forces.mean():.0f} N "
-                      f"symmetry {stats['symmetry']:.4f}", flush=True)
+                      f"symmetry {stats['symmetry']:.4f}"
+                      + (f" body contacts/10s {hits / crowd_samples * 300:.2f}" if crowd_samples else ""), flush=True)
             if state["epoch"] % config.refresh_clips_every == 0:
                 pool.refresh()
                 obs = torch.from_numpy(pool.reset())
@@ -394,7 +400,8 @@ def train(config: TrainConfig, run_dir: Path, hours: float | None = None, init: 
 
 
 LOG_COLUMNS = ["epoch", "samples", "hours", "reward", "falls_per_10s", "assist", "assist_force_mean", "assist_force_max",
-               "kl", "lr", "value_loss", "samples_per_s", "symmetry", "style_reward", "policy_judged_mocap"]
+               "kl", "lr", "value_loss", "samples_per_s", "symmetry", "style_reward", "policy_judged_mocap",
+               "body_contacts_per_10s"]  # > 50 N contacts with another body, per 10 s of the crowd workers' bodies
 
 
 def _open_log(path: Path):
