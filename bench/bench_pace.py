@@ -40,8 +40,8 @@ def crowd_rtf(policy_path, agents: int, seconds: float) -> None:
           f"(end to end {seconds / sum(t.values()):.2f}x); fell {int(out['fell'].sum())}")
 
 
-def training_rate(policy_path, steps: int = 100) -> None:
-    env = TrackingEnv(EnvConfig(num_envs=32, clips_per_body=2))
+def training_rate(policy_path, steps: int = 100, crowd: int = 0) -> None:
+    env = TrackingEnv(EnvConfig(num_envs=32, clips_per_body=2, crowd=crowd))
     policy, meta = load_tracker(policy_path)
     env.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
     obs = env.reset()
@@ -51,7 +51,8 @@ def training_rate(policy_path, steps: int = 100) -> None:
             action = policy.act(torch.from_numpy(obs)).numpy()
         obs = env.step(action)[0]
     rate = steps * 32 / (time.perf_counter() - start)
-    print(f"training env, 32 humanoids, one core: {rate:.0f} samples/s (with policy inference, no update)")
+    kind = f"in crowds of {crowd}, colliding" if crowd else "alone"
+    print(f"training env, 32 humanoids {kind}, one core: {rate:.0f} samples/s (with policy inference, no update)")
 
 
 def main() -> None:
@@ -63,6 +64,7 @@ def main() -> None:
     torch.set_num_threads(1)
     crowd_rtf(args.policy, args.agents, args.seconds)
     training_rate(args.policy)
+    training_rate(args.policy, crowd=8)  # the tracker run's crowd worker (configs/pace_tracker.json)
 
 
 if __name__ == "__main__":
