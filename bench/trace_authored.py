@@ -6,7 +6,7 @@ Prints one markdown table and, with --out, writes it into a results file (replac
 the "<!-- table: LABEL -->" markers, so a before/after pair can live in one file).
 
     python bench/trace_authored.py [--scenes exit_flows,doorway,demo] [--planners trace,orca] [--seed N] [--threads 1]
-                                   [--option name=value ...] [--out docs/results/trace_authored.md --label after]
+                                   [--option name=value ...] [--weight name=value ...] [--out docs/results/trace_authored.md --label after]
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ sys.path.insert(0, str(REPO))
 
 from bench.authored_scores import SceneScores, score  # noqa: E402
 from trace_pace_addon.pipeline import PLANNERS, default_scene, plan  # noqa: E402
-from trace_pace_addon.scene import CrowdScene  # noqa: E402
+from trace_pace_addon.scene import GUIDANCE_WEIGHT_NAMES, CrowdScene  # noqa: E402
 
 SCENES = REPO / "bench" / "scenes"
 HEADER = ("| scene | planner | waypoints | finals | intermediate | timed | collisions | clearance (m) | "
@@ -57,10 +57,14 @@ def parse_options(pairs: list[str]) -> dict:
     return options
 
 
-def run_scene(name: str, planner: str, options: dict, seed: int | None = None) -> SceneScores:
+def run_scene(name: str, planner: str, options: dict, seed: int | None = None,
+              weights: dict | None = None) -> SceneScores:
     scene = load_scene(name)
     if seed is not None:  # another draw of the same scene: one run moves a scene by a waypoint or a pair
         scene = dataclasses.replace(scene, seed=seed)
+    if weights:  # guidance weights over the scene's own (the 100-step scale, as a scene gives them)
+        scene = dataclasses.replace(scene, guidance=dataclasses.replace(
+            scene.guidance, weights={**scene.guidance.weights, **weights}))
     t0 = time.perf_counter()
     result = plan(scene, planner, planner_options=options if planner == "trace" else None)
     wall = time.perf_counter() - t0
@@ -94,6 +98,8 @@ def main(argv=None) -> int:
     p.add_argument("--planners", default="orca,trace", help="comma-separated, from " + ", ".join(PLANNERS))
     p.add_argument("--option", action="append", default=[], help="TRACE planner option name=value")
     p.add_argument("--seed", type=int, help="plan with this seed instead of each scene's own")
+    p.add_argument("--weight", action="append", default=[],
+                   help="guidance weight name=value over each scene's (e.g. obstacle_avoidance=100)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--out", type=Path, help="results file to write the table into")
     p.add_argument("--label", default="latest", help="which table of --out to replace")
@@ -105,11 +111,15 @@ def main(argv=None) -> int:
     if unknown:
         raise SystemExit(f"--scenes: unknown {', '.join(sorted(unknown))} (have {', '.join(scene_names())}, {DEMO})")
     options = parse_options(args.option)
+    weights = parse_options(args.weight)
+    bad = set(weights) - set(GUIDANCE_WEIGHT_NAMES)
+    if bad or not all(isinstance(v, (int, float)) for v in weights.values()):
+        raise SystemExit(f"--weight: expected name=number with names from {', '.join(GUIDANCE_WEIGHT_NAMES)}")
     lines = [HEADER]
     print(HEADER, flush=True)
     for name in names:
         for planner in args.planners.split(","):
-            lines.append(row(name, planner, run_scene(name, planner, options, args.seed)))
+            lines.append(row(name, planner, run_scene(name, planner, options, args.seed, weights)))
             print(lines[-1], flush=True)
     if args.out:
         write_section(args.out, args.label, "\n".join(lines))
