@@ -98,3 +98,14 @@ def test_eval_follows_the_plans_retimed_to_the_speed_cap(monkeypatch):
     monkeypatch.setattr(pacer, "table", lambda *args: "")
     cli.eval_physics(["--speed-cap", "1.7", "--settings", "crowd", "--plans", "orca"])
     assert got["cap"] == 1.7
+
+
+def test_the_system_rows_guide_as_the_paper_and_the_product_do():
+    from trace_pace_addon.evaluation import system
+    setting = pacer.make_setting("obstacles", 4, 2.0, np.random.default_rng(0))
+    guidance = {row: system._system_scene(setting, "obstacles", row, np.random.default_rng(1)).guidance
+                for row in ("trace_none", "trace", "trace_all")}
+    assert not any((guidance["trace_none"].waypoints, guidance["trace_none"].obstacle_avoidance))
+    assert guidance["trace"].obstacle_avoidance and not guidance["trace"].agent_avoidance  # the paper's row
+    assert guidance["trace_all"].obstacle_avoidance and guidance["trace_all"].agent_avoidance  # the product's
+    assert "trace_all" in system.SYSTEM_ROWS
