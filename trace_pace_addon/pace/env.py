@@ -268,11 +268,11 @@ class TrackingEnv(Tracker):
         contacts = self.world.contacts()
         fell = contacts.fallen | self.collapsed()
         reward, far = self._reward(fell)
-        hit = contacts.agent if self.config.crowd else np.zeros_like(fell)
+        hit = contacts.agent  # never where bodies are alone: their worlds do not collide them
         terminated = fell | far | hit
-        truncated = ~terminated & ((self.frame >= self.bank.frames - 1) | (self.age >= MAX_EPISODE))
-        if self.config.crowd:  # a crowd's clip ends for all its bodies at once, failed or not
-            truncated = (self.frame >= self.bank.frames - 1) & ~terminated
+        ended = self.frame >= self.bank.frames - 1
+        # a crowd's clip ends for all its bodies at once; a body alone also ends at the episode limit
+        truncated = ~terminated & (ended if self.config.crowd else ended | (self.age >= MAX_EPISODE))
         info = {"assist_force": self.last_assist_force.copy(), "fell": fell, "far": far, "hit_agent": hit}
         if self.config.style_features:  # the frame this step ended in, before any reset replaces it
             info["style_frame"] = self.pose_features()
