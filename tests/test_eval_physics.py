@@ -104,8 +104,9 @@ def test_the_system_rows_guide_as_the_paper_and_the_product_do():
     from trace_pace_addon.evaluation import system
     setting = pacer.make_setting("obstacles", 4, 2.0, np.random.default_rng(0))
     guidance = {row: system._system_scene(setting, "obstacles", row, np.random.default_rng(1)).guidance
-                for row in ("trace_none", "trace", "trace_all")}
+                for row in ("trace_none", "trace", "trace_all", "trace_all_value")}
     assert not any((guidance["trace_none"].waypoints, guidance["trace_none"].obstacle_avoidance))
     assert guidance["trace"].obstacle_avoidance and not guidance["trace"].agent_avoidance  # the paper's row
     assert guidance["trace_all"].obstacle_avoidance and guidance["trace_all"].agent_avoidance  # the product's
-    assert "trace_all" in system.SYSTEM_ROWS
+    assert guidance["trace_all_value"] == guidance["trace_all"]  # the product's, with the value on top
+    assert {"trace_all", "trace_all_value"} <= set(system.SYSTEM_ROWS)

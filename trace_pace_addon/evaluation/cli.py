@@ -130,7 +130,7 @@ def eval_physics(argv: Optional[list[str]] = None, system: bool = False) -> int:
     p.add_argument("--speed-cap", type=float, default=None,
                    help="retime the plans to at most this speed (m/s; default: the tracker's training top speed; 0 = no cap)")
     p.add_argument("--out", default=None, help="write the table here (e.g. docs/results/pacer.md)")
-    p.add_argument("--value", default=None, help="task value for the trace_value row (default assets/pace/value.pt)")
+    p.add_argument("--value", default=None, help="task value for the trace_value and trace_all_value rows (default assets/pace/value.pt)")
     args = p.parse_args(argv)
     kind = closed_loop.SystemEvalOptions if system else pacer.PacerEvalOptions
     options = kind(agents=args.agents, seconds=args.seconds, scenes=args.scenes, seed=args.seed,
@@ -146,7 +146,7 @@ def eval_physics(argv: Optional[list[str]] = None, system: bool = False) -> int:
     if system:
         from ..pace.value import DEFAULT_VALUE
         value = options.value or DEFAULT_VALUE
-        if "trace_value" in options.plans and not Path(value).is_file():
+        if {"trace_value", "trace_all_value"} & set(options.plans) and not Path(value).is_file():
             p.error(f"--value: {value} not found (make it with `python -m trace_pace_addon train pace-value`)")
         text = closed_loop.system_table(closed_loop.run_system(options), options, command)
     else:

@@ -17,7 +17,7 @@ from ..pace.style import StyleScore
 from .pacer import (PacerEvalOptions, Setting, averaged, cap_words, judge_line, mocap_joint_speeds, physics_measures,
                     plans_for, scenes_of)
 
-SYSTEM_ROWS = ("procedural", "orca", "trace_none", "trace", "trace_value", "trace_all")
+SYSTEM_ROWS = ("procedural", "orca", "trace_none", "trace", "trace_value", "trace_all", "trace_all_value")
 GUIDANCE = {"terrain": "waypoints", "obstacles": "obstacle_avoidance", "crowd": "agent_avoidance"}
 PAPER_SYSTEM = {  # Tables 3 and 4: fail, follow err, waypoint err (Table 4), discrim reward
     ("terrain", "procedural"): (0.133, 0.680, None, 1.950), ("terrain", "trace_none"): (0.093, 0.104, None, 1.887),
@@ -31,7 +31,8 @@ PAPER_SYSTEM = {  # Tables 3 and 4: fail, follow err, waypoint err (Table 4), di
 
 def _system_scene(setting: Setting, kind: str, row: str, rng) -> CrowdScene:
     """The setting's scene with the row's guidance: none; waypoints plus the setting's own guidance (the
-    paper's rows); or, for "trace_all", waypoints, obstacle and agent avoidance together (the product's)."""
+    paper's rows); or, for "trace_all" and "trace_all_value", waypoints, obstacle and agent avoidance together
+    (the product's)."""
     data = setting.scene.to_dict()
     for a in data["agents"]:
         a["body"] = {**a.get("body", {}), "height": float(rng.uniform(1.5, 1.95)),
@@ -40,7 +41,7 @@ def _system_scene(setting: Setting, kind: str, row: str, rng) -> CrowdScene:
              "social_groups": False}
     if row != "trace_none":
         flags[GUIDANCE[kind]] = True
-    if row == "trace_all":
+    if row in ("trace_all", "trace_all_value"):
         flags.update(obstacle_avoidance=True, agent_avoidance=True)
     data["guidance"] = {**data.get("guidance", {}), **flags}
     if setting.heightfield is not None:
@@ -78,7 +79,7 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
                 planner_options = {}
                 if row == "trace_none":
                     planner_options["guidance_mode"] = "none"
-                if row == "trace_value":
+                if row in ("trace_value", "trace_all_value"):
                     planner_options["value_fn"] = ValueGuidance(options.value or DEFAULT_VALUE,
                                                                  setting.heightfield)
                 result = pipeline.run_pipeline(scene, "orca" if row == "orca" else "trace", "physics",
@@ -104,7 +105,7 @@ def system_table(rows: list[dict], options: SystemEvalOptions, command: str) -> 
         "trace_none: unguided TRACE; trace: waypoint guidance plus the setting's guidance (terrain: waypoints only; "
         "obstacles: obstacle avoidance; crowd: agent avoidance); trace_value: the same plus the tracker's task "
         "value (pace/value.py); trace_all: waypoints, obstacle and agent avoidance together, as the product plans (no "
-        "row of the paper's). Fail = fell, or pelvis 0.5 m off its reference, or touched an obstacle or another "
+        "row of the paper's); trace_all_value: the same plus the task value (the question whether value guidance should be on in the product). Fail = fell, or pelvis 0.5 m off its reference, or touched an obstacle or another "
         "agent with more than 50 N (PACER's contact threshold), split into obstacle and agent contacts (an agent may "
         "count in both); 'grazed' counts any touch. Following error: mean pelvis distance from the kinematic reference of the plan being followed (m). "
         "Waypoint error: final position to the last waypoint (m). Paper numbers in brackets; the paper's TRACE row "
