@@ -85,7 +85,7 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
     motion: EnumProperty(name="Motion", items=MOTIONS, default='kinematic')
     physics_clearance: FloatProperty(name="Physics Clearance", description="Physics motion: plan as if every "
                                      "agent were at least this wide a disc, since simulated bodies swing their "
-                                     "arms and legs (0 = the agents' own radii)", default=0.5, min=0.0, max=1.0,
+                                     "arms and legs (0 = the agents' own radii)", default=0.55, min=0.0, max=1.0,
                                      unit='LENGTH')
     physics_speed_cap: BoolProperty(name="Physics Speed Cap", description="Physics motion: slow every plan along "
                                     "its path to the physics tracker's training top speed (2 m/s for the bundled "

@@ -4,9 +4,10 @@ A scene's agents are discs (`Body.radius`, 0.3 m by default), and planners keep 
 physics humanoids are wider than that once they walk: with their arm swing, capsule bodies touched with
 more than 50 N wherever plans passed 0.6-0.8 m apart (10th / 50th / 90th percentile of the pelvis distance
 at a hit 0.58 / 0.63 / 0.82 m, docs/results/pacer.md), and with plans 0.9 m apart their strides still
-reach into each other's (pelvises 0.9-1.3 m apart at a hit). So for physics the planners see every disc
-widened to `PHYSICS_CLEARANCE` (`with_clearance`); the scene itself, its collision counts included, is
-unchanged.
+reach into each other's (pelvises 0.9-1.3 m apart at a hit); with plans 1.0 m apart a leading foot still
+meets the trailing ankle or knee of the body walking 1 m in front (pelvises 0.97-1.04 m apart,
+docs/results/system.md). So for physics the planners see every disc widened to `PHYSICS_CLEARANCE`
+(`with_clearance`); the scene itself, its collision counts included, is unchanged.
 """
 from __future__ import annotations
 
@@ -22,8 +23,11 @@ from .scene import CrowdScene
 
 # ORCA plans followed by the physics tracker (eval pacer, 30 agents): fail in terrain / obstacles / crowd
 # 0.47 / 0.60 / 0.97 with 0.3 m discs, 0.23 / 0.17 / 0.22 with 0.45 m and 0.23 / 0.10 / 0.07 with 0.5 m
-# (2 scenes); the demo over seeds 0-9: 21 failed bodies of 100 with 0.45 m, 11 with 0.5 m (system.md)
-PHYSICS_CLEARANCE = 0.5
+# (2 scenes); the demo over seeds 0-9: 21 failed bodies of 100 with 0.45 m, 11 with 0.5 m (system.md). With
+# the 41.74 M tracker, closed loop (eval system, 3 scenes), ORCA / TRACE with the product's guidance fail
+# 0.06 / 0.02, 0.07 / 0.12, 0.11 / 0.12 with 0.5 m and 0.04 / 0.04, 0.02 / 0.09, 0.00 / 0.02 with 0.55 m
+# (0.6 m: the crowd 0.00 / 0.06); the demo 10 failed bodies of 100 with 0.5 m, 4 with 0.55 m
+PHYSICS_CLEARANCE = 0.55
 
 
 def widened(scene: CrowdScene, clearance: float) -> CrowdScene:

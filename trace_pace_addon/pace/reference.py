@@ -55,8 +55,9 @@ def crowd_paths(rng: np.random.Generator, count: int, seconds: float = 10.0, cen
                 half: float = 3.5, clearance: float = 0.5, max_speed: float = 1.8) -> tuple[np.ndarray, np.ndarray]:
     """(count, T, 2) positions and (count, T) headings at 10 Hz: ORCA plans of `count` agents that start
     1.2 m apart in a square of side 2 `half` round `centre` and cross it to the far side, discs of
-    `clearance` (the planning clearance for physics, clearance.py), so that bodies pass one another as
-    closely as the product's plans let them."""
+    `clearance` (0.5 m: the physics planning clearance when the tracker run started on crowds, a little
+    under today's, clearance.py), so that bodies pass one another at least as closely as the product's
+    plans let them."""
     from ..orca import plan_orca
     from ..scene import CrowdScene
 
