@@ -150,6 +150,9 @@ class CROWD_PT_settings(_CrowdPanel, bpy.types.Panel):
         sub = col.row()
         sub.active = s.motion == 'physics'
         sub.prop(s, "physics_speed_cap")
+        sub = col.row()
+        sub.active = s.motion == 'physics' and s.planner == 'trace'
+        sub.prop(s, "physics_value_guidance")
         row = col.row(align=True)
         row.prop(s, "use_target_speed", text="")
         sub = row.row()

@@ -1,4 +1,5 @@
-"""The panel's Physics Clearance and Physics Speed Cap reach the engine worker's command line for physics motion only, with bpy."""
+"""The panel's Physics Clearance, Physics Speed Cap and Physics Value Guidance reach the engine worker's command line
+for physics motion only, with bpy."""
 from blender_session import CAPTURE, run_bpy
 
 
@@ -24,5 +25,12 @@ settings.physics_speed_cap = False
 assert worker.build_parser().parse_args(job_args()).speed_cap == 0.0, seen[-1]
 settings.motion = 'kinematic'
 assert "--speed-cap" not in job_args(), seen[-1]
+# value guidance: the engine's default (on) unless unticked, for TRACE's closed loop only
+settings.motion, settings.planner = 'physics', 'trace'
+assert settings.physics_value_guidance and worker.build_parser().parse_args(job_args()).value_guidance is None, seen[-1]
+settings.physics_value_guidance = False
+assert worker.build_parser().parse_args(job_args()).value_guidance is False, seen[-1]
+settings.planner = 'orca'
+assert "--no-value-guidance" not in job_args(), seen[-1]
 print("OK")
 ''', tmp_path)

@@ -27,8 +27,8 @@ def planner_options(args) -> dict:
             options[key] = value
     if args.guidance_grad is not None:
         options["through_denoiser"] = args.guidance_grad == "denoiser"
-    if getattr(args, "value_guidance", False):
-        options["value_guidance"] = True
+    if getattr(args, "value_guidance", None) is not None:
+        options["value_guidance"] = args.value_guidance
     return options
 
 
@@ -89,9 +89,9 @@ def add_trace_options(p: argparse.ArgumentParser) -> None:
                        help="with agent avoidance or groups: choose each agent's sample jointly (default) or one "
                             "sample index for the whole scene (the paper's filter)")
     trace.add_argument("--weights", help="TRACE weights file (default: the bundled model in assets/trace)")
-    trace.add_argument("--value-guidance", action="store_true",
-                       help="with --motion physics: also guide by the physics tracker's task value "
-                            "(assets/pace/value.pt; weight 'value' in the scene's guidance weights)")
+    trace.add_argument("--value-guidance", action=argparse.BooleanOptionalAction, default=None,
+                       help="guide TRACE by the physics tracker's task value too (assets/pace/value.pt; weight "
+                            "'value' in the scene's guidance weights); on by default with --motion physics")
 
 
 def build_parser() -> argparse.ArgumentParser:

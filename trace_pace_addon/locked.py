@@ -158,8 +158,11 @@ def replan(scene: CrowdScene, earlier: CrowdResult, only: Sequence[str], planner
     if motion not in ("none", "kinematic"):
         raise PipelineError(f"re-planning some agents works with kinematic motion or none, not {motion!r} "
                             "(physics simulates every body together: animate everyone)")
+    options = dict(planner_options or {})
+    if options.pop("value_guidance", False):
+        raise PipelineError("value guidance: needs --motion physics (it is the physics tracker's value of the plans)")
     locked = LockedPaths.from_result(scene, earlier, only)
-    inner = make_planner(planner, planner_options)
+    inner = make_planner(planner, options or None)
     inner.locked = locked
     plan_share = 0.6 if motion == "kinematic" else 1.0
     result = run(scene, LockedPlanner(inner, locked), PlanFollower(), progress=progress.sub(0.0, plan_share))

@@ -105,7 +105,9 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
     """Plan every agent of `scene`, then (optionally) give each plan full-body motion; physics runs the
     closed loop (the planner replans every 2 s from the simulated bodies), planning with every agent's
     disc widened to `clearance` (clearance.py; 0 = the scene's own radii) and every plan retimed to at
-    most `speed_cap` m/s (speed_cap.py; None = the tracker's training speed, 0 = no cap)."""
+    most `speed_cap` m/s (speed_cap.py; None = the tracker's training speed, 0 = no cap). TRACE in the
+    closed loop is also guided by the tracker's task value (pace/value.py) unless `planner_options` has
+    "value_guidance": False."""
     progress = ensure(progress)
     motion = motion or "none"
     if motion not in MOTIONS:
@@ -114,8 +116,12 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
         raise PipelineError(f"clearance: {clearance:g} m is outside 0-1 m (0 = plan with the scene's own agent radii)")
     cap = physics_speed_cap(speed_cap, policy) if motion == "physics" else 0.0
     options = dict(planner_options or {})
-    if options.pop("value_guidance", False):
-        if motion != "physics" or planner != "trace":
+    value_guidance = options.pop("value_guidance", None)
+    closed_loop_trace = motion == "physics" and planner == "trace"
+    if "value_fn" in options:  # a value function given as such (the evaluations' own)
+        value_guidance = False
+    if value_guidance if value_guidance is not None else closed_loop_trace:  # on by default there (system.md)
+        if not closed_loop_trace:
             raise PipelineError("value guidance: needs --planner trace and --motion physics (it is the physics "
                                 "tracker's value of TRACE's plans)")
         from .pace.value import DEFAULT_VALUE, ValueGuidance

@@ -76,7 +76,7 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
                 result = pipeline.animate(scene, CrowdResult(scene.agent_ids, 0.1, pos, head), "physics",
                                           policy=options.policy, speed_cap=options.cap())
             else:
-                planner_options = {}
+                planner_options = {"value_guidance": False} if row != "orca" else {}
                 if row == "trace_none":
                     planner_options["guidance_mode"] = "none"
                 if row in ("trace_value", "trace_all_value"):

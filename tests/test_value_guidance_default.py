@@ -1,0 +1,47 @@
+"""TRACE's closed loop with physics is guided by the tracker's task value by default; the flag turns it off."""
+import numpy as np
+import pytest
+
+from trace_pace_addon import cli, pipeline
+from trace_pace_addon.pace import value
+from trace_pace_addon.scene import CrowdScene
+from test_speed_cap import RecordingFollower
+
+
+def small_scene() -> CrowdScene:
+    return CrowdScene.from_dict({"version": 1, "duration": 2.0, "fps": 30, "seed": 0, "agents": [
+        {"id": "a", "position": [0.0, 0.0], "waypoints": [{"position": [6.0, 0.0]}]},
+        {"id": "b", "position": [0.0, 3.0], "waypoints": [{"position": [6.0, 3.0]}]}]})
+
+
+@pytest.fixture
+def valued(monkeypatch):
+    """Counts the calls of the task value; physics replaced by executing the plans."""
+    import trace_pace_addon.pace.follow as follow
+    monkeypatch.setattr(follow, "PhysicsFollower", RecordingFollower)
+    calls = []
+    original = value.ValueGuidance.__call__
+
+    def counting(self, plans):
+        calls.append(1)
+        return original(self, plans)
+    monkeypatch.setattr(value.ValueGuidance, "__call__", counting)
+    return calls
+
+
+def test_value_guidance_is_on_for_the_closed_loop_and_can_be_turned_off(valued):
+    pipeline.run_pipeline(small_scene(), "trace", "physics")
+    assert valued, "the default closed loop never asked the task value"
+    valued.clear()
+    pipeline.run_pipeline(small_scene(), "trace", "physics", planner_options={"value_guidance": False})
+    assert not valued
+
+
+def test_the_cli_turns_it_off_and_refuses_it_without_physics(valued, tmp_path, capsys):
+    path = tmp_path / "scene.json"
+    small_scene().to_json(path)
+    args = ["animate", str(path), "--planner", "trace", "--out", str(tmp_path / "r.npz")]
+    assert cli.main(args + ["--motion", "physics", "--no-value-guidance"]) == 0 and not valued
+    assert cli.main(args + ["--motion", "kinematic", "--value-guidance"]) != 0
+    assert "value guidance: needs --planner trace and --motion physics" in capsys.readouterr().err
+    assert np.load(tmp_path / "r.npz", allow_pickle=False) is not None  # the first run's result stands
