@@ -30,11 +30,14 @@ def valued(monkeypatch):
 
 
 def test_value_guidance_is_on_for_the_closed_loop_and_can_be_turned_off(valued):
-    pipeline.run_pipeline(small_scene(), "trace", "physics")
+    from trace_pace_addon.pace.follow import physics_summary
+    on = pipeline.run_pipeline(small_scene(), "trace", "physics")
     assert valued, "the default closed loop never asked the task value"
+    assert any("task value" in line for line in physics_summary(on.extras, on.agent_ids))
     valued.clear()
-    pipeline.run_pipeline(small_scene(), "trace", "physics", planner_options={"value_guidance": False})
-    assert not valued
+    off = pipeline.run_pipeline(small_scene(), "trace", "physics", planner_options={"value_guidance": False})
+    assert not valued and "value_guidance" not in off.extras
+    assert not any("task value" in line for line in physics_summary(off.extras, off.agent_ids))
 
 
 def test_the_cli_turns_it_off_and_refuses_it_without_physics(valued, tmp_path, capsys):

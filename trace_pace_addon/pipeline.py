@@ -145,6 +145,8 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
         result.extras.update(follower.extras())
         if cap:
             result.extras["speed_cap"] = np.float32(cap)
+        if "value_fn" in options:
+            result.extras["value_guidance"] = np.bool_(True)  # the summary says so (pace/follow.py)
         result.validate()
         progress.report(1.0, "done")
         return result

@@ -328,7 +328,8 @@ def obstacles_from_scene(scene) -> list[Obstacle3D]:
 
 
 def physics_summary(extras: dict, agent_ids) -> list[str]:
-    """Lines for the CLI: falls with time and place, contact counts, the assist used, the speed cap."""
+    """Lines for the CLI: falls with time and place, contact counts, the assist used, the speed cap, value
+    guidance."""
     lines = []
     kinds = extras["physics_event_kind"]
     for a, k, t, p in zip(extras["physics_event_agent"], kinds, extras["physics_event_time"],
@@ -346,4 +347,6 @@ def physics_summary(extras: dict, agent_ids) -> list[str]:
     capped = cap_summary(extras, agent_ids)
     if capped:  # right after the counts: the plans the bodies followed were slower than planned
         lines.insert(1, capped)
+    if bool(extras.get("value_guidance", False)):
+        lines.insert(1, "plans guided by the tracker's task value too (--no-value-guidance turns it off)")
     return lines
