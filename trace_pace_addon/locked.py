@@ -151,16 +151,14 @@ def replan(scene: CrowdScene, earlier: CrowdResult, only: Sequence[str], planner
     """Re-plan (and, with motion "kinematic", re-animate) the agents `only`; everyone else keeps its path and
     motion from `earlier`, a result of this scene, and is avoided there (see the module docstring)."""
     from .loop import run
-    from .pipeline import make_planner
+    from .pipeline import make_planner, with_value_guidance
     from .plan_follower import PlanFollower
 
     progress = ensure(progress)
     if motion not in ("none", "kinematic"):
         raise PipelineError(f"re-planning some agents works with kinematic motion or none, not {motion!r} "
                             "(physics simulates every body together: animate everyone)")
-    options = dict(planner_options or {})
-    if options.pop("value_guidance", False):
-        raise PipelineError("value guidance: needs --motion physics (it is the physics tracker's value of the plans)")
+    options = with_value_guidance(scene, planner, motion, planner_options)  # refused here when asked for
     locked = LockedPaths.from_result(scene, earlier, only)
     inner = make_planner(planner, options or None)
     inner.locked = locked

@@ -115,22 +115,7 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
     if not 0.0 <= clearance <= 1.0:  # before any work
         raise PipelineError(f"clearance: {clearance:g} m is outside 0-1 m (0 = plan with the scene's own agent radii)")
     cap = physics_speed_cap(speed_cap, policy) if motion == "physics" else 0.0
-    options = dict(planner_options or {})
-    value_guidance = options.pop("value_guidance", None)
-    closed_loop_trace = motion == "physics" and planner == "trace"
-    if "value_fn" in options:  # a value function given as such (the evaluations' own)
-        value_guidance = False
-    if value_guidance if value_guidance is not None else closed_loop_trace:  # on by default there (system.md)
-        if not closed_loop_trace:
-            raise PipelineError("value guidance: needs --planner trace and --motion physics (it is the physics "
-                                "tracker's value of TRACE's plans)")
-        from .pace.value import DEFAULT_VALUE, ValueGuidance
-        from .terrain import Heightfield
-        if not DEFAULT_VALUE.is_file():
-            raise PipelineError(f"value guidance: {DEFAULT_VALUE} not found (make it with `python -m "
-                                "trace_pace_addon train pace-value --out assets/pace/value.pt`)")
-        options["value_fn"] = ValueGuidance(DEFAULT_VALUE, Heightfield.from_terrain(scene.terrain)
-                                            if scene.terrain is not None else None)
+    options = with_value_guidance(scene, planner, motion, planner_options)
     planner_options = options or None
     if motion == "physics":
         from .loop import run
@@ -155,6 +140,30 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
     result = animate(scene, result, motion, progress.sub(plan_share, 1.0, f"{motion} motion: "), policy=policy)
     progress.report(1.0, "done")
     return result
+
+
+def with_value_guidance(scene: CrowdScene, planner: str, motion: str, planner_options: Optional[dict]) -> dict:
+    """The planner's options with their "value_guidance" (None: on for TRACE's closed loop with physics,
+    docs/results/system.md) made into TRACE's `value_fn`, the tracker's task value (pace/value.py); a
+    `value_fn` given as such is kept. PipelineError where it is asked for anywhere else."""
+    options = dict(planner_options or {})
+    wanted = options.pop("value_guidance", None)
+    if "value_fn" in options:  # a value function given as such (the evaluations' own)
+        return options
+    closed_loop_trace = motion == "physics" and planner == "trace"
+    if not (closed_loop_trace if wanted is None else wanted):
+        return options
+    if not closed_loop_trace:
+        raise PipelineError("value guidance: needs --planner trace and --motion physics (it is the physics "
+                            "tracker's value of TRACE's plans)")
+    from .pace.value import DEFAULT_VALUE, ValueGuidance
+    from .terrain import Heightfield
+    if not DEFAULT_VALUE.is_file():
+        raise PipelineError(f"value guidance: {DEFAULT_VALUE} not found (make it with `python -m "
+                            "trace_pace_addon train pace-value --out assets/pace/value.pt`)")
+    options["value_fn"] = ValueGuidance(DEFAULT_VALUE, Heightfield.from_terrain(scene.terrain)
+                                        if scene.terrain is not None else None)
+    return options
 
 
 def physics_speed_cap(speed_cap: Optional[float], policy: Optional[str] = None) -> float:
