@@ -436,27 +436,39 @@ def _save(policy, optimizer, state, config, run_dir: Path, style: StyleReward | 
         "hours": round(state["seconds"] / 3600, 3), "train_config": json.dumps(asdict(config))})
 
 
-ASSIST_LEVELS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.75, 1.0)
+ASSIST_LEVELS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.75, 1.0)
 CALIBRATION_FALLS = 0.1  # falls per 10 s of simulated time the run-time assist level must stay under
+CALIBRATION_TERRAIN_TILES = 6  # the training terrain's size (configs/pace_tracker.json)
 
 
 def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 32, steps: int = 300, seed: int = 12345,
                      cap_scales: bool = False) -> dict:
     """The lowest assist level (not below the trained one) at which the policy falls less than
-    CALIBRATION_FALLS times per 10 s on fresh random paths and bodies; falls and force at each level tried."""
-    env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=2, assist_cap_scales=cap_scales, seed=seed))
+    CALIBRATION_FALLS times per 10 s on fresh random paths and bodies, both on flat ground and on the
+    procedural training terrain (flat alone let the 45.81 M policy through at level 0.50, which then fell
+    on half the terrain evaluation's bodies); per level tried, the falls on each ground (the worse one
+    decides) and the mean force."""
+    grounds = {"flat": 0, "terrain": CALIBRATION_TERRAIN_TILES}
+    worlds = {name: TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=2, terrain_tiles=tiles,
+                                          assist_cap_scales=cap_scales, seed=seed))
+              for name, tiles in grounds.items()}
     tried = {}
     for level in [round(trained, 3)] + [a for a in ASSIST_LEVELS if a > trained + 1e-9]:
-        env.assist = level
-        obs, falls, force = env.reset(), 0, []
-        for _ in range(steps):
-            with torch.no_grad():
-                action = policy.act(torch.from_numpy(obs), deterministic=True).numpy()
-            obs, _, term, _, info = env.step(action)
-            falls += int(term.sum())
-            force.append(info["assist_force"].mean())
-        tried[level] = {"falls_per_10s": round(falls / (envs * steps) * 300, 3), "force_mean": round(float(np.mean(force)), 1)}
-        if tried[level]["falls_per_10s"] < CALIBRATION_FALLS:
+        row, force = {}, []
+        for name, env in worlds.items():
+            env.assist = level
+            obs, falls = env.reset(), 0
+            for _ in range(steps):
+                with torch.no_grad():
+                    action = policy.act(torch.from_numpy(obs), deterministic=True).numpy()
+                obs, _, term, _, info = env.step(action)
+                falls += int(term.sum())
+                force.append(info["assist_force"].mean())
+            row[f"falls_per_10s_{name}"] = round(falls / (envs * steps) * 300, 3)
+        row["falls_per_10s"] = max(row[f"falls_per_10s_{name}"] for name in grounds)
+        row["force_mean"] = round(float(np.mean(force)), 1)
+        tried[level] = row
+        if row["falls_per_10s"] < CALIBRATION_FALLS:
             return {"level": level, "tried": tried}
     return {"level": 1.0, "tried": tried}
 
