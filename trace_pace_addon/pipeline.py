@@ -116,6 +116,8 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
         raise PipelineError(f"clearance: {clearance:g} m is outside 0-1 m (0 = plan with the scene's own agent radii)")
     cap = physics_speed_cap(speed_cap, policy) if motion == "physics" else 0.0
     options = with_value_guidance(scene, planner, motion, planner_options)
+    if motion == "physics" and planner == "trace":  # touching discs are touching bodies (trace/planner.py `_halt`)
+        options.setdefault("halt_touching", True)
     planner_options = options or None
     if motion == "physics":
         from .loop import run

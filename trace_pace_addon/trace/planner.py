@@ -88,7 +88,9 @@ CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path e
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
             "selection": "joint", "solver": "auto", "eta": None, "guidance_scale": None,  # None: the solver's default
             "warm_steps": None}
-OPTION_KEYS = set(DEFAULTS) | {"weights", "value_fn"}
+# "halt_touching": see `_halt`; True for the closed loop with physics (pipeline.run_pipeline), where touching discs
+# are touching bodies
+OPTION_KEYS = set(DEFAULTS) | {"weights", "value_fn", "halt_touching"}
 
 
 # ---------------------------------------------------------------- weights
@@ -627,9 +629,9 @@ class _RunMemory:
 class TracePlanner:
     """Guided TRACE sampling of every agent's next horizon (5.2 s at 10 Hz) from the loop's state.
 
-    `options`: DEFAULTS' keys, plus "weights" (a weights file; or the `weights` argument) and "value_fn" (a
-    value-function guidance). Each Plan's extras: the chosen sample per agent and every objective's loss
-    per sample (`trace_chosen_sample` (N,), `trace_loss_<name>` (N, S))."""
+    `options`: DEFAULTS' keys, plus "weights" (a weights file; or the `weights` argument), "value_fn" (a
+    value-function guidance) and "halt_touching" (`_halt`). Each Plan's extras: the chosen sample per agent
+    and every objective's loss per sample (`trace_chosen_sample` (N,), `trace_loss_<name>` (N, S))."""
     name = "trace"
     locked = None  # locked.LockedPaths: agents kept on given paths; guidance and the choice see those paths
 
@@ -637,6 +639,7 @@ class TracePlanner:
         options = dict(options or {})
         weights = options.pop("weights", None) or weights
         self.value_fn = options.pop("value_fn", None)
+        self.halt_touching = bool(options.pop("halt_touching", None))
         self.options = sampler_options(options)
         self.model, self.cfg = load_model(weights)
         self.schedule = Schedule.from_config(self.cfg.diffusion, min(self.options.steps, self.cfg.diffusion.steps))
@@ -674,7 +677,7 @@ class TracePlanner:
             allowed = None if off is None else off <= off[np.arange(len(off)), result.chosen][:, None]
             result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii(), allowed,
                                      executed_steps(scene.duration, state.time, dt, horizon), start=start,
-                                     speeds=result.speeds, headings=result.headings)
+                                     speeds=result.speeds, headings=result.headings, halt_touching=self.halt_touching)
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
@@ -715,7 +718,8 @@ def executed_steps(duration: float, time: float, dt: float, horizon: int) -> int
 
 def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radii: np.ndarray,
              allowed: Optional[np.ndarray] = None, steps: int = SEPARATE_STEPS, start: Optional[np.ndarray] = None,
-             speeds: Optional[np.ndarray] = None, headings: Optional[np.ndarray] = None) -> np.ndarray:
+             speeds: Optional[np.ndarray] = None, headings: Optional[np.ndarray] = None,
+             halt_touching: bool = False) -> np.ndarray:
     """The chosen samples (N,) changed where two chosen plans still overlap (centres closer than the two
     radii) in their first `steps`: one agent of the pair (the later, else the earlier) takes its
     lowest-loss sample (`losses` (N, S)) that overlaps no other chosen plan there, where it has one among
@@ -723,8 +727,8 @@ def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radi
     `start` (N, 2) is given, one of them yields: its chosen plan, in place in `positions` (and `speeds`),
     walked after a wait, at half speed or not at all (YIELDS), where that frees it; where nothing frees any pair (a
     jam), one agent takes what overlaps the others less (`_ease`), and pairs easing leaves deep in each
-    other stop before they meet (`_halt`, with `headings`). The joint choice minimises a soft sum, in which
-    a route or a timed waypoint can outweigh an overlap."""
+    other stop before they meet (`_halt`, with `headings` and `halt_touching`). The joint choice minimises
+    a soft sum, in which a route or a timed waypoint can outweigh an overlap."""
     chosen = chosen.copy()
     near = positions[:, :, :steps]  # (N, S, steps, 2)
     rows = np.arange(len(chosen))
@@ -757,23 +761,32 @@ def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radi
         if not fixed:
             break
     if start is not None:
-        _halt(positions, speeds, headings, chosen, start, need, steps)
+        _halt(positions, speeds, headings, chosen, start, need, steps, halt_touching)
     return chosen
 
 
 def _halt(positions: np.ndarray, speeds: Optional[np.ndarray], headings: Optional[np.ndarray], chosen: np.ndarray,
-          start: np.ndarray, need: np.ndarray, steps: int) -> None:
+          start: np.ndarray, need: np.ndarray, steps: int, touching: bool = False) -> None:
     """In place, the last resort after easing (which ends at a local minimum, some pairs' centres 0.2-0.4 m
     apart): the pair whose chosen plans first come within HALT_OVERLAP of touching (centres closer than
     the two radii less it) in their first `steps` both stop where they were the step before and stand
     for the rest of the plan; repeated (a walker running into one standing is stopped in turn) until no
-    pair does, except pairs that start closer than touching."""
+    pair does, except pairs that start closer than touching, or with `touching` only those that start
+    closer than the halt itself stops pairs (HALT_OVERLAP within touching).
+
+    Halted pairs stand between the two: without `touching` such a pair is free to walk into the other on
+    the next plan. Kinematic scenes leave it so, since halting those pairs too held the dense plaza's
+    crossing flows still (bench/scenes/plaza_dense.json, seeds 0-2: 22 / 41 / 35 of 44 arrived instead of
+    35 / 41 / 40, with 0 colliding pairs instead of 7 / 0 / 4). With physics, touching discs are touching
+    bodies (discs widened to clearance.PHYSICS_CLEARANCE): the crowd setting of `eval system` failed 0.103
+    of 300 bodies (10 scenes), every one by an agent contact, with the pairs' plans 0.2-0.7 m apart after starting at
+    1.0-1.1 m; with `touching` 0.043 (docs/results/system.md)."""
     n = len(chosen)
     rows = np.arange(n)
     limit = need - HALT_OVERLAP
     # pairs that start a plan closer than touching are left to easing: halting them too would hold two
     # agents facing each other still for good (the dense plaza: 41 -> 36 of 44 arrived)
-    apart = np.linalg.norm(start[:, None] - start[None], axis=-1) >= need
+    apart = np.linalg.norm(start[:, None] - start[None], axis=-1) >= (limit if touching else need)
     np.fill_diagonal(apart, False)
     for _ in range(2 * n):  # each pass stops an agent earlier than before: it ends
         plans = positions[rows, chosen, :steps]
