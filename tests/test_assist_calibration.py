@@ -37,7 +37,10 @@ def test_calibration_picks_the_level_the_terrain_needs(monkeypatch):
     row = result["tried"][0.3]
     assert row["falls_per_10s_flat"] == 0.0 and row["falls_per_10s_terrain"] > train.CALIBRATION_FALLS
     assert row["falls_per_10s"] == row["falls_per_10s_terrain"]
+    assert row["stopped"] == round(1 / 30, 2)  # every body fell on the first step: no need to go on
+    assert "falls_per_10s_terrain" not in result["tried"][0.2]  # failed on flat ground: terrain not tried
     assert list(result["tried"]) == [0.2, 0.25, 0.3, 0.4, 0.5, 0.6]
+    assert "stopped" not in result["tried"][0.6]
 
 
 def test_calibration_falls_back_to_full_assist(monkeypatch):

@@ -437,38 +437,50 @@ def _save(policy, optimizer, state, config, run_dir: Path, style: StyleReward | 
 
 
 ASSIST_LEVELS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5, 0.6, 0.75, 1.0)
-CALIBRATION_FALLS = 0.1  # falls per 10 s of simulated time the run-time assist level must stay under
+# falls per 10 s of simulated time the run-time assist level must stay under, on 64 bodies for 20 s each
+# ground. The bundled 41.74 M tracker fell 0.17 / 0.03 / 0.00 times on flat ground and 0.38 / 0.21 / 0.03
+# on terrain at levels 0.5 / 0.6 / 0.75; in the terrain evaluation (ORCA plans, 30 bodies) 3 fell at 0.6
+# and none at 0.75. (At 0.1 on 32 bodies for 10 s, one terrain draw, it had passed at 0.6.)
+CALIBRATION_FALLS = 0.05
 CALIBRATION_TERRAIN_TILES = 6  # the training terrain's size (configs/pace_tracker.json)
 
 
-def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 32, steps: int = 300, seed: int = 12345,
+def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 64, steps: int = 600, seed: int = 12345,
                      cap_scales: bool = False) -> dict:
     """The lowest assist level (not below the trained one) at which the policy falls less than
     CALIBRATION_FALLS times per 10 s on fresh random paths and bodies, both on flat ground and on the
     procedural training terrain (flat alone let the 45.81 M policy through at level 0.50, which then fell
-    on half the terrain evaluation's bodies); per level tried, the falls on each ground (the worse one
-    decides) and the mean force."""
+    on half the terrain evaluation's bodies); per level tried, the falls per 10 s on each ground (the worse
+    one decides; a level stops being tried once its falls can no longer pass, "stopped" then says after
+    how many seconds) and the mean force."""
     grounds = {"flat": 0, "terrain": CALIBRATION_TERRAIN_TILES}
     worlds = {name: TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=2, terrain_tiles=tiles,
                                           assist_cap_scales=cap_scales, seed=seed))
               for name, tiles in grounds.items()}
+    allowed = CALIBRATION_FALLS * envs * steps / 300  # falls a level may have over the whole rollout
     tried = {}
     for level in [round(trained, 3)] + [a for a in ASSIST_LEVELS if a > trained + 1e-9]:
-        row, force = {}, []
+        row, force, passed = {}, [], True
         for name, env in worlds.items():
             env.assist = level
             obs, falls = env.reset(), 0
-            for _ in range(steps):
+            for step in range(steps):
                 with torch.no_grad():
                     action = policy.act(torch.from_numpy(obs), deterministic=True).numpy()
                 obs, _, term, _, info = env.step(action)
                 falls += int(term.sum())
                 force.append(info["assist_force"].mean())
-            row[f"falls_per_10s_{name}"] = round(falls / (envs * steps) * 300, 3)
-        row["falls_per_10s"] = max(row[f"falls_per_10s_{name}"] for name in grounds)
+                if falls >= allowed:
+                    break
+            row[f"falls_per_10s_{name}"] = round(falls / (envs * (step + 1)) * 300, 3)
+            if falls >= allowed:
+                row["stopped"] = round((step + 1) / 30.0, 2)
+                passed = False
+                break
+        row["falls_per_10s"] = max(v for k, v in row.items() if k.startswith("falls_per_10s_"))
         row["force_mean"] = round(float(np.mean(force)), 1)
         tried[level] = row
-        if row["falls_per_10s"] < CALIBRATION_FALLS:
+        if passed:
             return {"level": level, "tried": tried}
     return {"level": 1.0, "tried": tried}
 
