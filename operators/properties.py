@@ -88,8 +88,9 @@ class CROWD_PG_settings(bpy.types.PropertyGroup):
                                      "arms and legs (0 = the agents' own radii)", default=0.55, min=0.0, max=1.0,
                                      unit='LENGTH')
     physics_value_guidance: BoolProperty(name="Physics Value Guidance", description="Physics motion with "
-                                         "TRACE: also guide the plans by the physics tracker's value of them "
-                                         "(how well it expects to follow each); off = the scene's guidance only",
+                                         "TRACE over terrain: also guide the plans by the physics tracker's value "
+                                         "of them (how well it expects to follow each over the ground; flat "
+                                         "scenes plan without it); off = the scene's guidance only",
                                          default=True)
     physics_speed_cap: BoolProperty(name="Physics Speed Cap", description="Physics motion: slow every plan along "
                                     "its path to the physics tracker's training top speed (2 m/s for the bundled "

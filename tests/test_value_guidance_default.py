@@ -1,4 +1,5 @@
-"""TRACE's closed loop with physics is guided by the tracker's task value by default; the flag turns it off."""
+"""TRACE's closed loop with physics over terrain is guided by the tracker's task value by default (flat scenes
+are not: the value knows only the ground); the flag turns it off or on."""
 import numpy as np
 import pytest
 
@@ -8,10 +9,13 @@ from trace_pace_addon.scene import CrowdScene
 from test_speed_cap import RecordingFollower
 
 
-def small_scene() -> CrowdScene:
-    return CrowdScene.from_dict({"version": 1, "duration": 2.0, "fps": 30, "seed": 0, "agents": [
+def small_scene(terrain: bool = False) -> CrowdScene:
+    data = {"version": 1, "duration": 2.0, "fps": 30, "seed": 0, "agents": [
         {"id": "a", "position": [0.0, 0.0], "waypoints": [{"position": [6.0, 0.0]}]},
-        {"id": "b", "position": [0.0, 3.0], "waypoints": [{"position": [6.0, 3.0]}]}]})
+        {"id": "b", "position": [0.0, 3.0], "waypoints": [{"position": [6.0, 3.0]}]}]}
+    if terrain:  # a ramp rising 0.1 m per metre eastwards
+        data["terrain"] = {"heights": [[0.1 * x for x in range(-2, 11)]] * 9, "origin": [-2.0, -2.0], "cell": 1.0}
+    return CrowdScene.from_dict(data)
 
 
 @pytest.fixture
@@ -29,20 +33,27 @@ def valued(monkeypatch):
     return calls
 
 
-def test_value_guidance_is_on_for_the_closed_loop_and_can_be_turned_off(valued):
+def test_value_guidance_is_on_for_the_closed_loop_over_terrain_and_can_be_turned_off(valued):
     from trace_pace_addon.pace.follow import physics_summary
-    on = pipeline.run_pipeline(small_scene(), "trace", "physics")
-    assert valued, "the default closed loop never asked the task value"
+    on = pipeline.run_pipeline(small_scene(terrain=True), "trace", "physics")
+    assert valued, "the default closed loop over terrain never asked the task value"
     assert any("task value" in line for line in physics_summary(on.extras, on.agent_ids))
     valued.clear()
-    off = pipeline.run_pipeline(small_scene(), "trace", "physics", planner_options={"value_guidance": False})
+    off = pipeline.run_pipeline(small_scene(terrain=True), "trace", "physics", planner_options={"value_guidance": False})
     assert not valued and "value_guidance" not in off.extras
     assert not any("task value" in line for line in physics_summary(off.extras, off.agent_ids))
 
 
+def test_flat_scenes_plan_without_it_unless_asked(valued):
+    flat = pipeline.run_pipeline(small_scene(), "trace", "physics")
+    assert not valued and "value_guidance" not in flat.extras
+    asked = pipeline.run_pipeline(small_scene(), "trace", "physics", planner_options={"value_guidance": True})
+    assert valued and bool(asked.extras["value_guidance"])
+
+
 def test_the_cli_turns_it_off_and_refuses_it_without_physics(valued, tmp_path, capsys):
     path = tmp_path / "scene.json"
-    small_scene().to_json(path)
+    small_scene(terrain=True).to_json(path)
     args = ["animate", str(path), "--planner", "trace", "--out", str(tmp_path / "r.npz")]
     assert cli.main(args + ["--motion", "physics", "--no-value-guidance"]) == 0 and not valued
     assert cli.main(args + ["--motion", "kinematic", "--value-guidance"]) != 0

@@ -91,7 +91,8 @@ def add_trace_options(p: argparse.ArgumentParser) -> None:
     trace.add_argument("--weights", help="TRACE weights file (default: the bundled model in assets/trace)")
     trace.add_argument("--value-guidance", action=argparse.BooleanOptionalAction, default=None,
                        help="guide TRACE by the physics tracker's task value too (assets/pace/value.pt; weight "
-                            "'value' in the scene's guidance weights); on by default with --motion physics")
+                            "'value' in the scene's guidance weights); on by default with --motion physics on a "
+                            "scene with terrain (the value knows the ground, not obstacles or agents)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -106,8 +106,8 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
     closed loop (the planner replans every 2 s from the simulated bodies), planning with every agent's
     disc widened to `clearance` (clearance.py; 0 = the scene's own radii) and every plan retimed to at
     most `speed_cap` m/s (speed_cap.py; None = the tracker's training speed, 0 = no cap). TRACE in the
-    closed loop is also guided by the tracker's task value (pace/value.py) unless `planner_options` has
-    "value_guidance": False."""
+    closed loop over terrain is also guided by the tracker's task value (pace/value.py; `planner_options`
+    "value_guidance": False / True turns it off / on anywhere in the closed loop, see with_value_guidance)."""
     progress = ensure(progress)
     motion = motion or "none"
     if motion not in MOTIONS:
@@ -145,15 +145,19 @@ def run_pipeline(scene: CrowdScene, planner: str = "orca", motion: Optional[str]
 
 
 def with_value_guidance(scene: CrowdScene, planner: str, motion: str, planner_options: Optional[dict]) -> dict:
-    """The planner's options with their "value_guidance" (None: on for TRACE's closed loop with physics,
-    docs/results/system.md) made into TRACE's `value_fn`, the tracker's task value (pace/value.py); a
-    `value_fn` given as such is kept. PipelineError where it is asked for anywhere else."""
+    """The planner's options with their "value_guidance" made into TRACE's `value_fn`, the tracker's task
+    value (pace/value.py); a `value_fn` given as such is kept. PipelineError where it is asked for anywhere
+    but TRACE's closed loop with physics.
+
+    None (the default) turns it on there for a scene with terrain: the value knows the ground under the
+    plan, not obstacles or other agents. Over 10 scenes per setting (docs/results/system.md, session 12)
+    it failed 20 / 26 / 13 bodies of 300 (terrain / obstacles / crowd) against 28 / 24 / 6 without."""
     options = dict(planner_options or {})
     wanted = options.pop("value_guidance", None)
     if "value_fn" in options:  # a value function given as such (the evaluations' own)
         return options
     closed_loop_trace = motion == "physics" and planner == "trace"
-    if not (closed_loop_trace if wanted is None else wanted):
+    if not (closed_loop_trace and scene.terrain is not None if wanted is None else wanted):
         return options
     if not closed_loop_trace:
         raise PipelineError("value guidance: needs --planner trace and --motion physics (it is the physics "
