@@ -150,7 +150,7 @@ class _EngineJob:
                     if not settings.physics_speed_cap:
                         args += ["--speed-cap", 0]  # the engine's default is the tracker's own training speed
                     if settings.planner == 'trace' and not settings.physics_value_guidance:
-                        args.append("--no-value-guidance")  # on by default in the engine
+                        args.append("--no-value-guidance")  # on by default in the engine over terrain
                 args += ["--motion", settings.motion, "--bodies"]
             prefs = preferences.get(context)
             if prefs is not None and prefs.allow_outside_files:  # the artist's explicit choice (issue 14)
