@@ -157,7 +157,7 @@ def with_value_guidance(scene: CrowdScene, planner: str, motion: str, planner_op
     if "value_fn" in options:  # a value function given as such (the evaluations' own)
         return options
     closed_loop_trace = motion == "physics" and planner == "trace"
-    if not (closed_loop_trace and scene.terrain is not None if wanted is None else wanted):
+    if not ((closed_loop_trace and scene.terrain is not None) if wanted is None else wanted):
         return options
     if not closed_loop_trace:
         raise PipelineError("value guidance: needs --planner trace and --motion physics (it is the physics "
