@@ -460,29 +460,37 @@ def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 64, steps:
     allowed = CALIBRATION_FALLS * envs * steps / 300  # falls a level may have over the whole rollout
     tried = {}
     for level in [round(trained, 3)] + [a for a in ASSIST_LEVELS if a > trained + 1e-9]:
-        row, force, passed = {}, [], True
+        row, force, worst = {}, [], 0.0
         for name, env in worlds.items():
-            env.assist = level
-            obs, falls = env.reset(), 0
-            for step in range(steps):
-                with torch.no_grad():
-                    action = policy.act(torch.from_numpy(obs), deterministic=True).numpy()
-                obs, _, term, _, info = env.step(action)
-                falls += int(term.sum())
-                force.append(info["assist_force"].mean())
-                if falls >= allowed:
-                    break
-            row[f"falls_per_10s_{name}"] = round(falls / (envs * (step + 1)) * 300, 3)
+            falls, ran = _rollout_falls(policy, env, level, steps, allowed, force)
+            row[f"falls_per_10s_{name}"] = rate = round(falls / (envs * ran) * 300, 3)
+            worst = max(worst, rate)
             if falls >= allowed:
-                row["stopped"] = round((step + 1) / 30.0, 2)
-                passed = False
+                row["stopped"] = round(ran / 30.0, 2)
                 break
-        row["falls_per_10s"] = max(v for k, v in row.items() if k.startswith("falls_per_10s_"))
+        row["falls_per_10s"] = worst
         row["force_mean"] = round(float(np.mean(force)), 1)
         tried[level] = row
-        if passed:
+        if "stopped" not in row:
             return {"level": level, "tried": tried}
     return {"level": 1.0, "tried": tried}
+
+
+def _rollout_falls(policy: ActorCritic, env: TrackingEnv, level: float, steps: int, allowed: float,
+                   force: list) -> tuple[int, int]:
+    """Falls of the policy over up to `steps` control steps at assist `level` (stopping once they reach
+    `allowed`) and the steps run; each step's mean assist force is appended to `force`."""
+    env.assist = level
+    obs, falls = env.reset(), 0
+    for step in range(1, steps + 1):
+        with torch.no_grad():
+            action = policy.act(torch.from_numpy(obs), deterministic=True).numpy()
+        obs, _, term, _, info = env.step(action)
+        falls += int(term.sum())
+        force.append(info["assist_force"].mean())
+        if falls >= allowed:
+            break
+    return falls, step
 
 
 def bundle(run_dir: Path, assets: Path) -> dict:

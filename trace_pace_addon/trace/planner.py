@@ -779,8 +779,8 @@ def _halt(positions: np.ndarray, speeds: Optional[np.ndarray], headings: Optiona
     crossing flows still (bench/scenes/plaza_dense.json, seeds 0-2: 22 / 41 / 35 of 44 arrived instead of
     35 / 41 / 40, with 0 colliding pairs instead of 7 / 0 / 4). With physics, touching discs are touching
     bodies (discs widened to clearance.PHYSICS_CLEARANCE): the crowd setting of `eval system` failed 0.103
-    of 300 bodies (10 scenes), every one by an agent contact, with the pairs' plans 0.2-0.7 m apart after starting at
-    1.0-1.1 m; with `touching` 0.043 (docs/results/system.md)."""
+    of 300 bodies (10 scenes), every one by an agent contact, with the pairs' plans 0.2-0.7 m apart after
+    starting at 1.0-1.1 m; with `touching` 0.043 (docs/results/system.md)."""
     n = len(chosen)
     rows = np.arange(n)
     limit = need - HALT_OVERLAP
