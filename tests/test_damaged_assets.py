@@ -246,7 +246,8 @@ def test_pace_value_training_records_its_file_in_the_manifest(bundled_copy):
     out = bundled_copy / "pace" / "value.pt"
     before = assets_check.file_digest(out)
     assert value.main(["--policy", str(bundled_copy / "pace" / "tracker.pt"), "--out", str(out),
-                       "--steps", "400", "--envs", "2", "--terrain-tiles", "0"]) == 0
+                       "--steps", "400", "--envs", "2", "--terrain-tiles", "0", "--crowd", "2",
+                       "--crowd-clearances", "0.3"]) == 0
     assert assets_check.file_digest(out) != before
-    load_value(out)
+    assert load_value(out).others  # fitted on a crowd world too: it reads the other agents
     assert assets_check.check_all(bundled_copy) == []

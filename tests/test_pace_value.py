@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from trace_pace_addon.pace import value
-from trace_pace_addon.pace.value import CUT, FAILED, GAMMA, TaskValue, ValueGuidance, discounted
+from trace_pace_addon.pace.value import CUT, FAILED, GAMMA, NEAR, TaskValue, ValueGuidance, discounted, nearest_other
 from trace_pace_addon.terrain import Heightfield
 from trace_pace_addon.trace.guidance import Plans
 
@@ -26,16 +26,14 @@ def test_discounted_returns_stop_at_failures_and_distrust_cut_episodes():
 def _plans(heading=0.0, speed=1.2, n=2, s=3):
     t = (torch.arange(52) + 1) * 0.1
     pos = torch.stack([speed * t * np.cos(heading), speed * t * np.sin(heading)], -1).expand(n, s, 52, 2).clone()
-    pos = pos + torch.tensor([[3.0, 1.0], [0.0, 0.0]])[:, None, None, :]
+    start = torch.tensor([[3.0, 1.0], [0.0, 0.0]])[:n]
+    pos = pos + start[:, None, None, :]
     return Plans(positions=pos.requires_grad_(True), headings=torch.full((n, s, 52), heading),
-                 speeds=torch.full((n, s, 52), speed), start=torch.tensor([[3.0, 1.0], [0.0, 0.0]]), dt=0.1)
+                 speeds=torch.full((n, s, 52), speed), start=start, dt=0.1)
 
 
 def test_value_guidance_is_differentiable_in_the_plan_and_the_terrain(tmp_path):
-    torch.manual_seed(0)
-    value = TaskValue()
-    path = tmp_path / "value.pt"
-    torch.save({"model": value.state_dict(), "hidden": list(value.hidden), "info": "{}"}, path)
+    path = _value_file(tmp_path, others=False)  # the plan alone: others have their own test
     slope = Heightfield((-10.0, -10.0), 0.5, np.tile(np.linspace(0.0, 4.0, 41), (41, 1)))
     guide = ValueGuidance(path, slope)
     plans = _plans()
@@ -57,5 +55,84 @@ def test_value_guidance_is_differentiable_in_the_plan_and_the_terrain(tmp_path):
 
 def test_value_training_refuses_too_short_a_collection(tmp_path):
     with pytest.raises(SystemExit, match="--steps above"):
-        value.main(["--out", str(tmp_path / "v.pt"), "--steps", "20", "--envs", "2", "--terrain-tiles", "0"])
+        value.main(["--out", str(tmp_path / "v.pt"), "--steps", "20", "--envs", "2", "--terrain-tiles", "0",
+                    "--crowd", "0"])
     assert not (tmp_path / "v.pt").exists()
+
+
+def test_value_training_names_envs_that_crowds_cannot_divide(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        value.main(["--out", str(tmp_path / "v.pt"), "--envs", "6", "--crowd", "4"])
+    assert "--envs (6) must be a multiple of --crowd (4)" in capsys.readouterr().err
+
+
+def test_nearest_other_reads_the_closest_agent_per_point_in_the_heading_frame():
+    points = torch.zeros(1, 10, 2)
+    others = torch.zeros(1, 3, 10, 2)
+    others[0, 0, :, 0] = 2.0  # 2 m along world +x
+    others[0, 1, :, 1] = torch.linspace(0.5, 5.0, 10)  # along +y, moving away
+    others[0, 2, :, 0] = -0.2  # the closest, but not present (the agent itself)
+    present = torch.tensor([[True, True, False]])
+    heading = torch.tensor([np.pi / 2])  # facing +y: world +y is ahead (local +x), world +x is to the right (-y)
+    f = nearest_other(points, others, present, torch.cos(heading), torch.sin(heading))[0]
+    near_y = others[0, 1, :, 1] < 2.0
+    d = torch.where(near_y, others[0, 1, :, 1], torch.tensor(2.0))
+    torch.testing.assert_close(f[:, 0], torch.exp(-(d / NEAR) ** 2))
+    length = (f[:, 0] * d / torch.sqrt(d ** 2 + 0.01))[:, None]  # a unit vector softened within 0.3 m
+    torch.testing.assert_close(f[near_y, 1:], length[near_y] * torch.tensor([1.0, 0.0]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(f[~near_y, 1:], length[~near_y] * torch.tensor([0.0, -1.0]), atol=1e-6, rtol=0)
+    alone = nearest_other(points, others, torch.zeros(1, 3, dtype=torch.bool), torch.ones(1), torch.zeros(1))
+    assert (alone == 0).all()
+
+
+def _value_file(tmp_path, others: bool, name="value.pt"):
+    torch.manual_seed(0)
+    v = TaskValue(others=others)
+    path = tmp_path / name
+    data = {"model": v.state_dict(), "hidden": list(v.hidden), "info": "{}"}
+    if others:  # files from before the value read other agents have no "others" key
+        data["others"] = True
+    torch.save(data, path)
+    return path
+
+
+def test_a_value_that_reads_others_moves_a_plan_with_respect_to_the_other_agents_plan(tmp_path):
+    guide = ValueGuidance(_value_file(tmp_path, others=True))
+    plans = _plans(n=2)
+    plans.positions.data[1] = plans.positions.data[0] + torch.tensor([0.0, 0.6])  # agent 1 walks 0.6 m beside 0
+    v = guide(plans)
+    v.sum().backward()
+    assert torch.isfinite(plans.positions.grad).all()
+    # agent 0's value depends on where agent 1's plan is: move 1 far away and it changes
+    far = _plans(n=2)
+    far.positions.data[1] = far.positions.data[0] + torch.tensor([0.0, 30.0])
+    assert not torch.allclose(guide(far)[0], v[0].detach())
+    # a single agent has no others and no NaN gradient
+    one = _plans(n=1, s=2)
+    guide(one).sum().backward()
+    assert torch.isfinite(one.positions.grad).all()
+
+
+def test_a_value_file_from_before_others_still_loads_and_ignores_them(tmp_path):
+    guide = ValueGuidance(_value_file(tmp_path, others=False, name="old.pt"))
+    assert not guide.value.others
+    near = _plans(n=2)
+    near.positions.data[1] = near.positions.data[0] + torch.tensor([0.0, 0.6])
+    far = _plans(n=2)
+    far.positions.data[1] = far.positions.data[0] + torch.tensor([0.0, 30.0])
+    torch.testing.assert_close(guide(near)[0], guide(far)[0])
+
+
+def test_fitting_features_read_the_other_member_of_each_crowd_and_nobody_for_bodies_alone():
+    from trace_pace_addon.pace.env import EnvConfig, TrackingEnv
+    env = TrackingEnv(EnvConfig(num_envs=4, clips_per_body=1, crowd=2, crowd_clearance=0.3, seed=0))
+    env.reset()
+    f = value._env_features(env)
+    assert f.shape == (4, value.FEATURES + value.OTHER_FEATURES)
+    pts = value.plan_points(env)
+    for a, b in ((0, 1), (1, 0), (2, 3), (3, 2)):  # crowds {0, 1} and {2, 3}
+        d = np.linalg.norm(pts[a] - pts[b], axis=-1)
+        np.testing.assert_allclose(f[a, value.FEATURES::3], np.exp(-(d / NEAR) ** 2), atol=1e-5)
+    alone = TrackingEnv(EnvConfig(num_envs=2, clips_per_body=1, seed=0))
+    alone.reset()
+    assert (value._env_features(alone)[:, value.FEATURES:] == 0).all()

@@ -75,6 +75,7 @@ class EnvConfig:
     # across one another (reference.crowd_paths) with their bodies colliding; a contact above 50 N with
     # another body ends the episode, as PACER's termination does
     crowd: int = 0
+    crowd_clearance: float = 0.5  # the crowds' ORCA disc radius (reference.crowd_paths); smaller: closer passes
     seed: int = 0
 
     def check(self) -> None:
@@ -229,7 +230,8 @@ class TrackingEnv(Tracker):
             half = c.terrain_tiles * TILE / 2 - TILE
             starts = self.rng.uniform(-half, half, (len(self.shapes), 2))
         return make_bank(self.shapes, c.clips_per_body, self.rng, c.clip_seconds, c.max_speed,
-                         height_at=hf.height_at if c.terrain_tiles else None, starts=starts, crowd=c.crowd)
+                         height_at=hf.height_at if c.terrain_tiles else None, starts=starts, crowd=c.crowd,
+                         crowd_clearance=c.crowd_clearance)
 
     def refresh_clips(self) -> None:
         """New random paths for the same bodies."""

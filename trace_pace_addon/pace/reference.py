@@ -126,7 +126,7 @@ def _angular_velocity_body(q: np.ndarray, dt: float) -> np.ndarray:
 
 def make_bank(shapes: Sequence[BodyShape], clips_per_body: int, rng: np.random.Generator, seconds: float = 10.0,
               max_speed: float = 3.0, height_at: Optional[Callable] = None,
-              starts: Optional[np.ndarray] = None, crowd: int = 0) -> ReferenceBank:
+              starts: Optional[np.ndarray] = None, crowd: int = 0, crowd_clearance: float = 0.5) -> ReferenceBank:
     """Random paths for every body, animated with the body's own proportions (motion matching + foot IK).
 
     `crowd` > 0: the bodies in crowds of that many (bodies k * crowd ... (k + 1) * crowd - 1), each crowd's
@@ -140,7 +140,8 @@ def make_bank(shapes: Sequence[BodyShape], clips_per_body: int, rng: np.random.G
         for g in range(len(shapes) // crowd):
             members = slice(g * crowd, (g + 1) * crowd)
             for j in range(clips_per_body):
-                paths[members, j], heads[members, j] = crowd_paths(rng, crowd, seconds, centre=(g * CROWD_SPACING, 0.0))
+                paths[members, j], heads[members, j] = crowd_paths(
+                    rng, crowd, seconds, centre=(g * CROWD_SPACING, 0.0), clearance=crowd_clearance)
         paths, heads = paths.reshape(-1, *paths.shape[2:]), heads.reshape(-1, heads.shape[-1])
     else:
         paths, heads = [], []

@@ -1,15 +1,20 @@
-"""The task value V(plan, terrain): how well the physics tracker will follow a plan, for TRACE's value guidance.
+"""The task value V(plan, terrain, others): how well the physics tracker will follow a plan, for TRACE's
+value guidance.
 
 PACER guides TRACE with its critic's value of the planned trajectory. Our tracker's critic sees the kinematic
 reference, not the plan, so the value is its own small network, fitted to the tracker's returns: the
 features are PACER's trajectory observation (10 future plan points 0.5 s apart, in the heading frame of
-the body) and the terrain height under each of them relative to the ground under the body; the target is
-the normalised discounted return (1 - gamma) sum gamma^k r_k of the tracker from that state, in [0, 1].
+the body), the terrain height under each of them relative to the ground under the body and, as PACER's
+crowd variant sees other agents in its height map, the nearest other agent's plan at each of those
+times; the target is the normalised discounted return (1 - gamma) sum gamma^k r_k of the tracker from
+that state, in [0, 1]. It is fitted on procedural terrain (bodies alone) and on crowds of bodies that
+collide, walking ORCA plans at several clearances so that some pass too close and touch.
 
     python -m trace_pace_addon train pace-value --policy assets/pace/tracker.pt --out assets/pace/value.pt
 
 `ValueGuidance(path, heightfield)` is the `value_fn` of the TRACE planner: plans (N, S, T, 2) at 10 Hz ->
-V (N, S), differentiable with respect to the plan (through the points and the terrain lookup).
+V (N, S), differentiable with respect to the plans (through the points, the terrain lookup and the
+distances between agents' plans of the same sample).
 """
 from __future__ import annotations
 
@@ -31,22 +36,46 @@ DEFAULT_VALUE = Path(__file__).resolve().parents[2] / "assets" / "pace" / "value
 POINTS = 10
 SPACING = 0.5  # seconds between plan points (PACER's trajectory observation)
 FEATURES = 3 * POINTS
+OTHER_FEATURES = 3 * POINTS
+NEAR = 1.0  # m: the nearest other agent's closeness at a plan point is exp(-(d / NEAR)^2)
 GAMMA = 0.99
 
 
 class TaskValue(nn.Module):
-    def __init__(self, hidden=(128, 128)):
+    """`others`: it also reads the nearest other agent per plan point (files from before it could are not)."""
+
+    def __init__(self, hidden=(128, 128), others: bool = True):
         super().__init__()
-        self.hidden = tuple(hidden)
-        self.net = mlp([FEATURES, *hidden, 1])
+        self.hidden, self.others = tuple(hidden), others
+        self.net = mlp([FEATURES + OTHER_FEATURES * others, *hidden, 1])
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.net(features)).squeeze(-1)
 
 
-def features(points: torch.Tensor, heights: torch.Tensor) -> torch.Tensor:
-    """(..., 10, 2) plan points in the heading frame and (..., 10) their terrain height above the body's ground."""
-    return torch.cat([points.flatten(-2) / 5.0, heights * 2.0], dim=-1)
+def features(points: torch.Tensor, heights: torch.Tensor, others: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """(..., 10, 2) plan points in the heading frame, (..., 10) their terrain height above the body's ground and,
+    for a value that reads them, (..., 10, 3) the nearest other agent per point (`nearest_other`)."""
+    parts = [points.flatten(-2) / 5.0, heights * 2.0] + ([others.flatten(-2)] if others is not None else [])
+    return torch.cat(parts, dim=-1)
+
+
+def nearest_other(points: torch.Tensor, others: torch.Tensor, present: torch.Tensor, cos, sin) -> torch.Tensor:
+    """The nearest other agent at each plan point: (..., 10, 3) closeness c = exp(-(d / NEAR)^2) and c times
+    the direction to it in the heading frame (a unit vector, softened within 0.3 m); zeros where none is.
+
+    points (..., 10, 2) and others (..., K, 10, 2): world positions at the same times; present (..., K) bool;
+    cos, sin (...): of the heading."""
+    off = others - points.unsqueeze(-3)  # (..., K, 10, 2)
+    dist = torch.sqrt((off ** 2).sum(-1) + 1e-12)
+    dist = dist.masked_fill(~present[..., None], 1e3)  # finite: exp(-d^2) and its gradient stay exactly 0
+    d, k = dist.min(dim=-2)  # (..., 10)
+    off = torch.gather(off, -3, k[..., None, :, None].expand(*k.shape[:-1], 1, k.shape[-1], 2)).squeeze(-3)
+    close = torch.exp(-(d / NEAR) ** 2)
+    unit = off / torch.sqrt(d ** 2 + 0.01)[..., None]  # a unit vector beyond 0.3 m, going to 0 smoothly at 0
+    c, s = cos[..., None], sin[..., None]
+    local = torch.stack([c * unit[..., 0] + s * unit[..., 1], -s * unit[..., 0] + c * unit[..., 1]], -1)
+    return torch.cat([close[..., None], close[..., None] * local], dim=-1)
 
 
 def _torch_heights(hf: Heightfield, xy: torch.Tensor) -> torch.Tensor:
@@ -68,7 +97,7 @@ def load_value(path) -> TaskValue:
     verify_asset(path)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-        value = TaskValue(data["hidden"])
+        value = TaskValue(data["hidden"], bool(data.get("others", False)))
         value.load_state_dict(data["model"])
     except UNREADABLE as e:
         raise unreadable_asset("task value", path, e, "restore it (git checkout assets/pace) or make it with "
@@ -96,8 +125,15 @@ class ValueGuidance:
         c, s = torch.cos(heading), torch.sin(heading)
         local = torch.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
         ground = _torch_heights(self.heightfield, plans.start.to(pos.dtype))[:, None, None]
-        heights = _torch_heights(self.heightfield, pos[..., idx, :]) - ground
-        return self.value(features(local, heights))
+        points = pos[..., idx, :]  # (N, S, 10, 2)
+        heights = _torch_heights(self.heightfield, points) - ground
+        others = None
+        if self.value.others:  # agent i's sample s against every other agent's sample s, as agent avoidance does
+            n = len(points)
+            across = points.transpose(0, 1).unsqueeze(0).expand(n, -1, -1, -1, -1)  # (N, S, N, 10, 2)
+            present = ~torch.eye(n, dtype=torch.bool)[:, None, :].expand(-1, points.shape[1], -1)
+            others = nearest_other(points, across, present, c[..., 0], s[..., 0])
+        return self.value(features(local, heights, others))
 
 
 # ---------------------------------------------------------------- fitting to the tracker's returns
@@ -106,13 +142,9 @@ class ValueGuidance:
 def trajectory_observation(tracker: Tracker) -> tuple[np.ndarray, np.ndarray]:
     """PACER's trajectory observation of every humanoid: its plan's next POINTS points (N, 10, 2) in its
     heading frame, and their terrain height above the ground under it (N, 10), from its current frame."""
-    b = tracker.bank
     pos, quat = tracker.state()[:2]
     heading = heading_of_root(quat)
-    t = tracker.frame / 30.0
-    plan = b.plan_positions[tracker.clip]  # (N, T, 2), 10 Hz from the clip's start
-    idx = np.minimum(np.round((t[:, None] + SPACING * np.arange(1, POINTS + 1)) * 10).astype(int), plan.shape[1] - 1)
-    pts = plan[np.arange(len(idx))[:, None], idx]
+    pts = plan_points(tracker)
     rel = pts - pos[:, None, :2]
     c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
     local = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
@@ -120,18 +152,36 @@ def trajectory_observation(tracker: Tracker) -> tuple[np.ndarray, np.ndarray]:
     return local, hf.height_at(pts) - hf.height_at(pos[:, :2])[:, None]
 
 
+def plan_points(tracker: Tracker) -> np.ndarray:
+    """(N, 10, 2) world points of every humanoid's plan, 0.5 s apart from its current frame."""
+    t = tracker.frame / 30.0
+    plan = tracker.bank.plan_positions[tracker.clip]
+    idx = np.minimum(np.round((t[:, None] + SPACING * np.arange(1, POINTS + 1)) * 10).astype(int), plan.shape[1] - 1)
+    return plan[np.arange(len(idx))[:, None], idx]
+
+
 def _env_features(env: TrackingEnv) -> np.ndarray:
-    """Features of every env's plan from its current frame, in its body's heading frame."""
+    """Features of every env's plan from its current frame, in its body's heading frame, with the nearest
+    member of its crowd (bodies alone have none)."""
     local, heights = trajectory_observation(env)
-    return features(torch.from_numpy(local), torch.from_numpy(heights)).numpy().astype(np.float32)
+    n, k = env.config.num_envs, max(env.config.crowd, 1)
+    points = torch.from_numpy(plan_points(env)).view(n // k, k, POINTS, 2)
+    across = points.unsqueeze(1).expand(-1, k, -1, -1, -1)  # (groups, k, k, 10, 2)
+    present = ~torch.eye(k, dtype=torch.bool).expand(n // k, -1, -1)
+    heading = torch.from_numpy(heading_of_root(env.state()[1])).view(n // k, k)
+    others = nearest_other(points, across, present, torch.cos(heading), torch.sin(heading)).view(n, POINTS, 3)
+    return features(torch.from_numpy(local), torch.from_numpy(heights), others).numpy().astype(np.float32)
 
 
-def collect(policy_path, steps: int, envs: int, terrain_tiles: int, seed: int):
+def collect(policy_path, steps: int, envs: int, terrain_tiles: int, seed: int, crowd: int = 0,
+            crowd_clearance: float = 0.5):
+    """Features, rewards and episode ends (steps, envs) of the tracker in one training world."""
     from .follow import load_tracker
     policy, meta = load_tracker(policy_path)
     from .train import assist_cap_scales
     env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=4, terrain_tiles=terrain_tiles,
-                                assist_cap_scales=assist_cap_scales(meta), seed=seed))
+                                assist_cap_scales=assist_cap_scales(meta), crowd=crowd,
+                                crowd_clearance=crowd_clearance, seed=seed))
     env.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
     obs = env.reset()
     feats, rewards, ends = [], [], []
@@ -189,16 +239,30 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m trace_pace_addon train pace-value", description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", default=None, help="tracker weights (default assets/pace/tracker.pt)")
     p.add_argument("--out", required=True)
-    p.add_argument("--steps", type=int, default=1500, help="control steps per env (30 Hz)")
-    p.add_argument("--envs", type=int, default=64)
+    p.add_argument("--steps", type=int, default=1500, help="control steps per env (30 Hz), in every world")
+    p.add_argument("--envs", type=int, default=64, help="bodies per world")
     p.add_argument("--terrain-tiles", type=int, default=6)
+    p.add_argument("--crowd", type=int, default=8, help="bodies per crowd in the crowd worlds (0: no crowd worlds)")
+    p.add_argument("--crowd-clearances", default="0.3,0.4,0.5",
+                   help="one crowd world per ORCA disc radius (m) of its plans: the smaller, the more bodies touch")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
+    clearances = [float(c) for c in args.crowd_clearances.split(",") if c.strip()] if args.crowd else []
+    if clearances and args.envs % args.crowd:
+        p.error(f"--envs ({args.envs}) must be a multiple of --crowd ({args.crowd})")
     torch.set_num_threads(1)
     start = time.time()
-    feats, rewards, ends = collect(args.policy, args.steps, args.envs, args.terrain_tiles, args.seed)
-    targets, valid = discounted(rewards, ends)
-    x, y = feats[valid], targets[valid]
+    worlds = [dict(terrain_tiles=args.terrain_tiles)] + [dict(terrain_tiles=0, crowd=args.crowd, crowd_clearance=c)
+                                                          for c in clearances]
+    xs, ys, touched = [], [], {}
+    for k, world in enumerate(worlds):
+        feats, rewards, ends = collect(args.policy, args.steps, args.envs, seed=args.seed + k, **world)
+        targets, valid = discounted(rewards, ends)
+        xs.append(feats[valid])
+        ys.append(targets[valid])
+        if "crowd" in world:  # how often a body met another: the value's evidence about others
+            touched[world["crowd_clearance"]] = round(float((ends == FAILED).sum()) / ends.size * 300, 2)
+    x, y = np.concatenate(xs), np.concatenate(ys)
     if len(x) < MIN_SAMPLES:
         raise SystemExit(f"train pace-value: only {len(x)} returns with enough future seen; use --steps above "
                          f"{int(2 / (1 - GAMMA))} (a return needs that many steps after it)")
@@ -207,8 +271,10 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     info = {"samples": int(len(x)), "held_out_mse": held_mse, "constant_mse": baseline, "gamma": GAMMA,
-            "minutes": round((time.time() - start) / 60, 1), "command": "train pace-value " + " ".join(argv or [])}
-    torch.save({"model": value.state_dict(), "hidden": list(value.hidden), "info": json.dumps(info)}, out)
+            "crowd_failures_per_10s": touched, "minutes": round((time.time() - start) / 60, 1),
+            "command": "train pace-value " + " ".join(argv or [])}
+    torch.save({"model": value.state_dict(), "hidden": list(value.hidden), "others": value.others,
+                "info": json.dumps(info)}, out)
     from ..assets_check import update_checksums
     update_checksums(out.parent)  # a value written into assets/ passes verify_asset on load
     print(json.dumps(info))
