@@ -10,7 +10,9 @@ Observation (`student_observation`): the tracker's self state (pelvis height, ro
 angles and velocities, key bodies; heading frame), body shape and assist level; PACER's trajectory (the
 plan's next 10 points 0.5 s apart in the heading frame, with their terrain height: `value.trajectory_observation`);
 and a GRID x GRID height map over GRID_EXTENT metres, centred on the pelvis and heading-aligned, of the
-terrain relative to the ground under the body. Action: the 69 PD targets in radians.
+terrain relative to the ground under the body. With the crowd map (PACER's crowd variant, `crowd_map`),
+the humanoids it can meet are painted into that map as discs of AGENT_RADIUS at their height, and two more
+GRID x GRID maps hold their planar velocity in the heading frame. Action: the 69 PD targets in radians.
 
 Each epoch the bodies are driven by the student, or, with probability `beta` (1 at the start, down to 0
 over `teacher_epochs`), by the teacher; the teacher labels every visited state with its PD targets, and
@@ -41,36 +43,76 @@ SHAPE_AND_ASSIST = 11  # the block that ends it
 GRID, GRID_EXTENT = 16, 3.2  # height map cells a side, metres a side
 HEIGHT_CLIP = 1.0  # m: terrain further above or below the body's ground reads as this
 OBS_SIZE = SELF_SIZE + SHAPE_AND_ASSIST + 3 * POINTS + GRID * GRID
+CROWD_OBS_SIZE = OBS_SIZE + 2 * GRID * GRID  # with the crowd map's two velocity maps
+AGENT_RADIUS = 0.3  # m: a humanoid's disc in the crowd map
 _CELLS = (np.arange(GRID) + 0.5) / GRID * GRID_EXTENT - GRID_EXTENT / 2
 GRID_POINTS = np.stack(np.meshgrid(_CELLS, _CELLS, indexing="ij"), -1).reshape(-1, 2)  # heading frame, x forward
+
+
+def _grid_world(pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
+    """(N, GRID * GRID, 2) world points of each body's heading-aligned grid."""
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    gx, gy = GRID_POINTS[None, :, 0], GRID_POINTS[None, :, 1]
+    return pos[:, None, :2] + np.stack([c * gx - s * gy, s * gx + c * gy], -1)
 
 
 def height_map(tracker: Tracker) -> np.ndarray:
     """(N, GRID * GRID) terrain heights around each pelvis, relative to the ground under it."""
     pos, quat = tracker.state()[:2]
-    heading = heading_of_root(quat)
-    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    gx, gy = GRID_POINTS[None, :, 0], GRID_POINTS[None, :, 1]
-    world = pos[:, None, :2] + np.stack([c * gx - s * gy, s * gx + c * gy], -1)
+    world = _grid_world(pos, heading_of_root(quat))
     hf = tracker.world.heightfield
     rel = hf.height_at(world.reshape(-1, 2)).reshape(len(pos), -1) - hf.height_at(pos[:, :2])[:, None]
     return np.clip(rel, -HEIGHT_CLIP, HEIGHT_CLIP)
 
 
-def student_observation(tracker: Tracker, teacher_obs: np.ndarray | None = None) -> np.ndarray:
-    """(N, OBS_SIZE) PACER's observation; `teacher_obs` (Tracker.observe) when already computed."""
+def crowd_map(tracker: Tracker) -> np.ndarray:
+    """(N, 3 * GRID * GRID): the height map with the other humanoids painted in (a disc of AGENT_RADIUS round
+    each pelvis, at the top of its head above the body's ground, clipped as the terrain is), then the
+    painted humanoid's planar velocity in the body's heading frame (x, then y; 0 off the discs). Only
+    humanoids the body can touch are painted: none in worlds that keep them apart."""
+    heights = height_map(tracker)
+    n = len(heights)
+    vel_maps = np.zeros((n, 2, GRID * GRID))
+    if tracker.world.agents_collide and n > 1:
+        pos, quat, _, vel = tracker.state()[:4]
+        heading = heading_of_root(quat)
+        world = _grid_world(pos, heading)  # (N, G, 2)
+        dist = np.linalg.norm(world[:, :, None] - pos[None, None, :, :2], axis=-1)  # (N, G, N)
+        dist[np.arange(n), :, np.arange(n)] = np.inf
+        nearest = dist.argmin(-1)  # (N, G)
+        on = np.take_along_axis(dist, nearest[..., None], -1)[..., 0] < AGENT_RADIUS
+        hf = tracker.world.heightfield
+        tops = hf.height_at(pos[:, :2]) + np.array([shape.height for shape in tracker.shapes])  # (N,)
+        rel_top = np.clip(tops[nearest] - hf.height_at(pos[:, :2])[:, None], -HEIGHT_CLIP, HEIGHT_CLIP)
+        heights = np.where(on, np.maximum(heights, rel_top), heights)
+        c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+        v = vel[nearest, :2]  # (N, G, 2) world
+        local = np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], 1)  # (N, 2, G)
+        vel_maps = np.where(on[:, None], local, 0.0)
+    return np.concatenate([heights, vel_maps.reshape(n, -1)], axis=1)
+
+
+def student_observation(tracker: Tracker, teacher_obs: np.ndarray | None = None, crowd: bool = False) -> np.ndarray:
+    """(N, OBS_SIZE) PACER's observation, (N, CROWD_OBS_SIZE) with `crowd` (the crowd map); `teacher_obs`
+    (Tracker.observe) when already computed."""
     teacher_obs = tracker.observe() if teacher_obs is None else teacher_obs
     points, heights = trajectory_observation(tracker)
+    around = crowd_map(tracker) if crowd else height_map(tracker)
     return np.concatenate([teacher_obs[:, :SELF_SIZE], teacher_obs[:, -SHAPE_AND_ASSIST:],
-                           points.reshape(len(points), -1), heights, height_map(tracker)], axis=1).astype(np.float32)
+                           points.reshape(len(points), -1), heights, around], axis=1).astype(np.float32)
 
 
 class Student(nn.Module):
-    """Observation -> PD targets (radians), with a running observation normaliser."""
+    """Observation -> PD targets (radians), with a running observation normaliser. `crowd_map`: it observes
+    the crowd map (files from before the map have none)."""
 
-    def __init__(self, obs_size: int = OBS_SIZE, act_size: int = NUM_HINGES, hidden=(512, 256)):
+    def __init__(self, obs_size: int = OBS_SIZE, act_size: int = NUM_HINGES, hidden=(512, 256),
+                 crowd_map: bool = False):
         super().__init__()
-        self.obs_size, self.act_size, self.hidden = obs_size, act_size, tuple(hidden)
+        if obs_size != (CROWD_OBS_SIZE if crowd_map else OBS_SIZE):
+            raise ValueError(f"a student {'with' if crowd_map else 'without'} the crowd map observes "
+                             f"{CROWD_OBS_SIZE if crowd_map else OBS_SIZE} values, not {obs_size}")
+        self.obs_size, self.act_size, self.hidden, self.crowd_map = obs_size, act_size, tuple(hidden), crowd_map
         self.norm = RunningNorm(obs_size)
         self.net = mlp([obs_size, *hidden, act_size])
 
@@ -78,7 +120,8 @@ class Student(nn.Module):
         return self.net(self.norm(obs))
 
     def config(self) -> dict:
-        return {"obs_size": self.obs_size, "act_size": self.act_size, "hidden": list(self.hidden)}
+        return {"obs_size": self.obs_size, "act_size": self.act_size, "hidden": list(self.hidden),
+                "crowd_map": self.crowd_map}
 
 
 def residual_actions(tracker: Tracker, targets: np.ndarray) -> np.ndarray:
@@ -101,6 +144,11 @@ class StudentConfig:
     clips_per_body: int = 8
     max_speed: float = 2.0
     terrain_tiles: int = 6
+    # the first `crowd_workers` workers distil on crowds of `crowd` colliding bodies on flat ground, as the
+    # tracker's run trains (train.TrainConfig); `crowd_map`: the student sees them (PACER's crowd variant)
+    crowd: int = 0
+    crowd_workers: int = 0
+    crowd_map: bool = False
     refresh_clips_every: int = 100  # epochs
     steps_per_epoch: int = 32
     teacher_epochs: int = 200  # beta falls from 1 to 0 over these epochs
@@ -130,7 +178,8 @@ class StudentControl:
 
     def __call__(self, tracker: Tracker) -> np.ndarray:
         with torch.no_grad():
-            targets = self.student(torch.from_numpy(student_observation(tracker))).numpy()
+            obs = student_observation(tracker, crowd=self.student.crowd_map)
+            targets = self.student(torch.from_numpy(obs)).numpy()
         return residual_actions(tracker, targets)
 
 
@@ -141,7 +190,7 @@ def _teacher(path):
     return policy, float(meta.get("run_assist", meta.get("assist", 0.0))), assist_cap_scales(meta)
 
 
-def _worker(conn, env_config: EnvConfig, teacher_path: str) -> None:
+def _worker(conn, env_config: EnvConfig, teacher_path: str, crowd_map: bool) -> None:
     """A TrackingEnv whose states the teacher labels here, next to the physics (one message per step)."""
     torch.set_num_threads(1)
     teacher, assist, _ = _teacher(teacher_path)
@@ -150,7 +199,7 @@ def _worker(conn, env_config: EnvConfig, teacher_path: str) -> None:
 
     def labelled():
         obs = env.observe()
-        return student_observation(env, obs), teacher_targets(env, teacher, obs).astype(np.float32)
+        return student_observation(env, obs, crowd_map), teacher_targets(env, teacher, obs).astype(np.float32)
 
     while True:
         command, payload = conn.recv()
@@ -173,10 +222,12 @@ class _Pool(Processes):
     """The distillation's TrackingEnvs with their teachers, in processes; answers concatenated over them."""
 
     def __init__(self, config: StudentConfig, cap_scales: bool, seed: int):
-        super().__init__(_worker, [(EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
-                                              max_speed=config.max_speed, terrain_tiles=config.terrain_tiles,
-                                              assist_cap_scales=cap_scales, seed=seed * 1000 + w), config.teacher)
-                                   for w in range(config.workers)])
+        def env(w: int) -> EnvConfig:
+            crowd = config.crowd if w < config.crowd_workers else 0
+            return EnvConfig(num_envs=config.envs_per_worker, clips_per_body=config.clips_per_body,
+                             max_speed=config.max_speed, terrain_tiles=0 if crowd else config.terrain_tiles,
+                             assist_cap_scales=cap_scales, crowd=crowd, seed=seed * 1000 + w)
+        super().__init__(_worker, [(env(w), config.teacher, config.crowd_map) for w in range(config.workers)])
 
     def _gather(self, command, payloads=None):
         parts = self._all(command, payloads)
@@ -195,8 +246,8 @@ class _Pool(Processes):
 class _Buffer:
     """The most recent `size` labelled states, in preallocated rings (an epoch adds to them in place)."""
 
-    def __init__(self, size: int):
-        self.obs, self.labels = torch.zeros((size, OBS_SIZE)), torch.zeros((size, NUM_HINGES))
+    def __init__(self, size: int, obs_size: int = OBS_SIZE):
+        self.obs, self.labels = torch.zeros((size, obs_size)), torch.zeros((size, NUM_HINGES))
         self.next, self.filled = 0, 0
 
     def add(self, obs: torch.Tensor, labels: torch.Tensor) -> None:
@@ -220,7 +271,8 @@ def distil(config: StudentConfig, run_dir: Path, hours: float | None = None) -> 
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    student = Student(hidden=config.hidden)
+    student = Student(CROWD_OBS_SIZE if config.crowd_map else OBS_SIZE, hidden=config.hidden,
+                      crowd_map=config.crowd_map)
     optimizer = torch.optim.Adam(student.parameters(), lr=config.learning_rate)
     state = {"epoch": 0, "samples": 0, "seconds": 0.0, "restarts": 0}
     checkpoint = run_dir / "checkpoint.pt"
@@ -242,7 +294,7 @@ def distil(config: StudentConfig, run_dir: Path, hours: float | None = None) -> 
     log = csv.writer(log_file)
     if new_log:
         log.writerow(LOG_COLUMNS)
-    buffer = _Buffer(config.buffer)
+    buffer = _Buffer(config.buffer, student.obs_size)
     started = last_save = time.time()
     base_seconds = state["seconds"]
     row: dict = {}

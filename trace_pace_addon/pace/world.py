@@ -52,6 +52,7 @@ class World:
     geom_owner: np.ndarray     # (ngeom,) humanoid of each geom, TERRAIN or OBSTACLE for static ones
     geom_joint: np.ndarray     # (ngeom,) skeleton joint of each humanoid geom, -1 for the world
     masses: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (N,) kg
+    agents_collide: bool = True  # whether humanoids collide with one another (training worlds: apart)
 
     @property
     def size(self) -> int:
@@ -194,10 +195,10 @@ def build_world(shapes: Sequence[BodyShape], positions: Optional[np.ndarray] = N
         h = heightfield.heights
         span = model.hfield_size[0, 2]
         model.hfield_data[:] = ((h - h.min()) / span).ravel()
-    return _index(model, specs, heightfield)
+    return _index(model, specs, heightfield, collide_agents)
 
 
-def _index(model: mujoco.MjModel, specs: list[HumanoidSpec], hf: Heightfield) -> World:
+def _index(model: mujoco.MjModel, specs: list[HumanoidSpec], hf: Heightfield, collide_agents: bool) -> World:
     hinge_names = [f"{JOINT_NAMES[1 + i // 3]}_{'xyz'[i % 3]}" for i in range(NUM_HINGES)]
     joint_id = lambda name: model.joint(name).id  # noqa: E731
     root = np.array([joint_id(s.prefix + "root") for s in specs], dtype=int)
@@ -220,4 +221,4 @@ def _index(model: mujoco.MjModel, specs: list[HumanoidSpec], hf: Heightfield) ->
                  root_qpos=model.jnt_qposadr[root], root_qvel=model.jnt_dofadr[root],
                  hinge_qpos=model.jnt_qposadr[hinges], hinge_qvel=model.jnt_dofadr[hinges],
                  actuators=actuators.reshape(-1, NUM_HINGES), bodies=bodies, geom_owner=geom_owner,
-                 geom_joint=geom_joint, masses=masses)
+                 geom_joint=geom_joint, masses=masses, agents_collide=collide_agents)
