@@ -47,3 +47,20 @@ def test_calibration_falls_back_to_full_assist(monkeypatch):
     monkeypatch.setattr(FakeEnv, "terrain_needs", 2.0)
     monkeypatch.setattr(train, "TrackingEnv", FakeEnv)
     assert train.calibrate_assist(StillPolicy(), 0.5, envs=2, steps=5)["level"] == 1.0
+
+
+def test_every_level_starts_from_the_same_clips_and_frames():
+    from trace_pace_addon.pace.env import EnvConfig, TrackingEnv
+    from trace_pace_addon.pace.follow import load_tracker
+    policy = load_tracker(None)[0]
+    env = TrackingEnv(EnvConfig(num_envs=2, clips_per_body=3, seed=0))
+    runs = []
+    for _ in range(2):
+        force = []
+        train._rollout_falls(policy, env, 0.5, 5, allowed=1e9, force=force, seed=3)
+        runs.append(force)
+    # the same start and a deterministic policy: the same rollout (up to the solver's warm start, 1e-13)
+    np.testing.assert_allclose(runs[0], runs[1], rtol=1e-9)
+    force = []
+    train._rollout_falls(policy, env, 0.5, 5, allowed=1e9, force=force, seed=4)
+    assert not np.allclose(force, runs[0], rtol=1e-3)

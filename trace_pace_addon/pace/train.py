@@ -462,7 +462,7 @@ def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 64, steps:
     for level in [round(trained, 3)] + [a for a in ASSIST_LEVELS if a > trained + 1e-9]:
         row, force, worst = {}, [], 0.0
         for name, env in worlds.items():
-            falls, ran = _rollout_falls(policy, env, level, steps, allowed, force)
+            falls, ran = _rollout_falls(policy, env, level, steps, allowed, force, seed)
             row[f"falls_per_10s_{name}"] = rate = round(falls / (envs * ran) * 300, 3)
             worst = max(worst, rate)
             if falls >= allowed:
@@ -477,10 +477,12 @@ def calibrate_assist(policy: ActorCritic, trained: float, envs: int = 64, steps:
 
 
 def _rollout_falls(policy: ActorCritic, env: TrackingEnv, level: float, steps: int, allowed: float,
-                   force: list) -> tuple[int, int]:
+                   force: list, seed: int) -> tuple[int, int]:
     """Falls of the policy over up to `steps` control steps at assist `level` (stopping once they reach
-    `allowed`) and the steps run; each step's mean assist force is appended to `force`."""
+    `allowed`) and the steps run; each step's mean assist force is appended to `force`. Every level starts
+    from the same clips and frames (the env's draws re-seeded), so that levels differ by the assist alone."""
     env.assist = level
+    env.rng = np.random.default_rng(seed)
     obs, falls = env.reset(), 0
     for step in range(1, steps + 1):
         with torch.no_grad():
