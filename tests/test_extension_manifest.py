@@ -71,7 +71,7 @@ def test_validate_build_install_enable_disable(tmp_path):
     # the models the add-on uses, and none it cannot select (24 MB of evaluation models used to ship)
     assert {"assets/trace/trace.pt", "assets/trace/config.json", "assets/pace/tracker.pt", "assets/pace/value.pt",
             "assets/motion/motion_db.npz", "assets/CHECKSUMS.sha256"} <= set(names)
-    assert not [n for n in names if n.startswith(("assets/trace/eth_ucy/", "assets/trace/mixed/"))
+    assert not [n for n in names if n.startswith(("assets/trace/eth_ucy/", "assets/trace/mixed/", "assets/pace/student_run/"))
                 or n in ("assets/pace/checkpoint.pt", "assets/pace/style.pt")]
     assert zip_path.stat().st_size < 12e6, zip_path.stat().st_size
     assert not any("__pycache__" in n or n.endswith(".pyc") for n in names)
