@@ -56,13 +56,18 @@ def _grid_world(pos: np.ndarray, heading: np.ndarray) -> np.ndarray:
     return pos[:, None, :2] + np.stack([c * gx - s * gy, s * gx + c * gy], -1)
 
 
+def _terrain_map(tracker: Tracker, pos: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The height map over the grid points `world` (N, G, 2), clipped, and the ground under each body (N,)."""
+    hf = tracker.world.heightfield
+    ground = hf.height_at(pos[:, :2])
+    rel = hf.height_at(world.reshape(-1, 2)).reshape(len(pos), -1) - ground[:, None]
+    return np.clip(rel, -HEIGHT_CLIP, HEIGHT_CLIP), ground
+
+
 def height_map(tracker: Tracker) -> np.ndarray:
     """(N, GRID * GRID) terrain heights around each pelvis, relative to the ground under it."""
     pos, quat = tracker.state()[:2]
-    world = _grid_world(pos, heading_of_root(quat))
-    hf = tracker.world.heightfield
-    rel = hf.height_at(world.reshape(-1, 2)).reshape(len(pos), -1) - hf.height_at(pos[:, :2])[:, None]
-    return np.clip(rel, -HEIGHT_CLIP, HEIGHT_CLIP)
+    return _terrain_map(tracker, pos, _grid_world(pos, heading_of_root(quat)))[0]
 
 
 def crowd_map(tracker: Tracker) -> np.ndarray:
@@ -70,20 +75,19 @@ def crowd_map(tracker: Tracker) -> np.ndarray:
     each pelvis, at the top of its head above the body's ground, clipped as the terrain is), then the
     painted humanoid's planar velocity in the body's heading frame (x, then y; 0 off the discs). Only
     humanoids the body can touch are painted: none in worlds that keep them apart."""
-    heights = height_map(tracker)
+    pos, quat, _, vel = tracker.state()[:4]
+    heading = heading_of_root(quat)
+    world = _grid_world(pos, heading)  # (N, G, 2)
+    heights, ground = _terrain_map(tracker, pos, world)
     n = len(heights)
     vel_maps = np.zeros((n, 2, GRID * GRID))
     if tracker.world.agents_collide and n > 1:
-        pos, quat, _, vel = tracker.state()[:4]
-        heading = heading_of_root(quat)
-        world = _grid_world(pos, heading)  # (N, G, 2)
         dist = np.linalg.norm(world[:, :, None] - pos[None, None, :, :2], axis=-1)  # (N, G, N)
         dist[np.arange(n), :, np.arange(n)] = np.inf
         nearest = dist.argmin(-1)  # (N, G)
         on = np.take_along_axis(dist, nearest[..., None], -1)[..., 0] < AGENT_RADIUS
-        hf = tracker.world.heightfield
-        tops = hf.height_at(pos[:, :2]) + np.array([shape.height for shape in tracker.shapes])  # (N,)
-        rel_top = np.clip(tops[nearest] - hf.height_at(pos[:, :2])[:, None], -HEIGHT_CLIP, HEIGHT_CLIP)
+        tops = ground + np.array([shape.height for shape in tracker.shapes])  # (N,)
+        rel_top = np.clip(tops[nearest] - ground[:, None], -HEIGHT_CLIP, HEIGHT_CLIP)
         heights = np.where(on, np.maximum(heights, rel_top), heights)
         c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
         v = vel[nearest, :2]  # (N, G, 2) world
@@ -102,6 +106,10 @@ def student_observation(tracker: Tracker, teacher_obs: np.ndarray | None = None,
                            points.reshape(len(points), -1), heights, around], axis=1).astype(np.float32)
 
 
+def observation_size(crowd_map: bool) -> int:
+    return CROWD_OBS_SIZE if crowd_map else OBS_SIZE
+
+
 class Student(nn.Module):
     """Observation -> PD targets (radians), with a running observation normaliser. `crowd_map`: it observes
     the crowd map (files from before the map have none)."""
@@ -109,9 +117,9 @@ class Student(nn.Module):
     def __init__(self, obs_size: int = OBS_SIZE, act_size: int = NUM_HINGES, hidden=(512, 256),
                  crowd_map: bool = False):
         super().__init__()
-        if obs_size != (CROWD_OBS_SIZE if crowd_map else OBS_SIZE):
+        if obs_size != observation_size(crowd_map):
             raise ValueError(f"a student {'with' if crowd_map else 'without'} the crowd map observes "
-                             f"{CROWD_OBS_SIZE if crowd_map else OBS_SIZE} values, not {obs_size}")
+                             f"{observation_size(crowd_map)} values, not {obs_size}")
         self.obs_size, self.act_size, self.hidden, self.crowd_map = obs_size, act_size, tuple(hidden), crowd_map
         self.norm = RunningNorm(obs_size)
         self.net = mlp([obs_size, *hidden, act_size])
@@ -271,8 +279,7 @@ def distil(config: StudentConfig, run_dir: Path, hours: float | None = None) -> 
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    student = Student(CROWD_OBS_SIZE if config.crowd_map else OBS_SIZE, hidden=config.hidden,
-                      crowd_map=config.crowd_map)
+    student = Student(observation_size(config.crowd_map), hidden=config.hidden, crowd_map=config.crowd_map)
     optimizer = torch.optim.Adam(student.parameters(), lr=config.learning_rate)
     state = {"epoch": 0, "samples": 0, "seconds": 0.0, "restarts": 0}
     checkpoint = run_dir / "checkpoint.pt"
