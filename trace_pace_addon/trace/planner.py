@@ -83,6 +83,9 @@ STOP_DECELERATION = 2.0  # m/s^2 it stops at before turning
 YIELDS = ((1.0, 5), (1.0, 10), (0.5, 0), (1.0, 20), (0.0, 0))
 SEPARATE_STEPS = 20  # plan steps (the part the loop executes before replanning) kept free of overlaps
 DEPTH_GAIN = 0.01  # metres of summed overlap depth a jam's easing step must remove
+DETOUR_BENDS = 4  # bends a plan may take to step round the plans in its way (`_detour`)
+DETOUR_WALKING = 0.5  # metres a plan must cover in the executed steps for `_detour` to bend it
+DETOUR_MARGIN = 0.05  # metres beyond touching that a detour passes the plans in its way and obstacles by
 HALT_OVERLAP = 0.1  # metres two discs may overlap by in a plan before both agents stop short (the score: 0.5 m)
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
@@ -677,7 +680,8 @@ class TracePlanner:
             allowed = None if off is None else off <= off[np.arange(len(off)), result.chosen][:, None]
             result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii(), allowed,
                                      executed_steps(scene.duration, state.time, dt, horizon), start=start,
-                                     speeds=result.speeds, headings=result.headings, halt_touching=self.halt_touching)
+                                     speeds=result.speeds, headings=result.headings, halt_touching=self.halt_touching,
+                                     clearance=memory.walkable.clearance, dt=dt)
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
@@ -719,14 +723,16 @@ def executed_steps(duration: float, time: float, dt: float, horizon: int) -> int
 def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radii: np.ndarray,
              allowed: Optional[np.ndarray] = None, steps: int = SEPARATE_STEPS, start: Optional[np.ndarray] = None,
              speeds: Optional[np.ndarray] = None, headings: Optional[np.ndarray] = None,
-             halt_touching: bool = False) -> np.ndarray:
+             halt_touching: bool = False, clearance: Optional[Callable[[np.ndarray], np.ndarray]] = None,
+             dt: float = 0.1) -> np.ndarray:
     """The chosen samples (N,) changed where two chosen plans still overlap (centres closer than the two
     radii) in their first `steps`: one agent of the pair (the later, else the earlier) takes its
     lowest-loss sample (`losses` (N, S)) that overlaps no other chosen plan there, where it has one among
     the `allowed` (N, S) (the planner: no closer to obstacles than its choice); where neither has one and
-    `start` (N, 2) is given, one of them yields: its chosen plan, in place in `positions` (and `speeds`),
-    walked after a wait, at half speed or not at all (YIELDS), where that frees it; where nothing frees any pair (a
-    jam), one agent takes what overlaps the others less (`_ease`), and pairs easing leaves deep in each
+    `start` (N, 2), `headings` and `clearance` (path (T, 2) -> metres to the nearest obstacle (T,)) are
+    given, one of them steps aside round the others (`_detour`); else, with `start`, one of them yields:
+    its chosen plan, in place in `positions` (and `speeds`), walked after a wait, at half speed or not at
+    all (YIELDS), where that frees it; where nothing frees any pair (a jam), one agent takes what overlaps the others less (`_ease`), and pairs easing leaves deep in each
     other stop before they meet (`_halt`, with `headings` and `halt_touching`). The joint choice minimises
     a soft sum, in which a route or a timed waypoint can outweigh an overlap."""
     chosen = chosen.copy()
@@ -751,7 +757,11 @@ def separate(positions: np.ndarray, losses: np.ndarray, chosen: np.ndarray, radi
                     break
             if fixed:
                 break
-            fixed = start is not None and any(_yield(positions, speeds, chosen, start, k, need, steps) for k in (j, i))
+            fixed = (start is not None and headings is not None and clearance is not None
+                     and any(_detour(positions, speeds, headings, chosen, start, k, need, steps, clearance, dt)
+                             for k in (j, i)))
+            fixed = fixed or (start is not None
+                              and any(_yield(positions, speeds, chosen, start, k, need, steps) for k in (j, i)))
             if fixed:
                 break
         # a jam (every agent's way out blocked by a third, as where two flows meet in a corridor): one agent
@@ -819,6 +829,43 @@ def _take_yield(positions: np.ndarray, speeds: Optional[np.ndarray], chosen: np.
         old = speeds[k, chosen[k]].copy()
         t = np.arange(len(old))
         speeds[k, chosen[k]] = np.where(t < wait, 0.0, pace * old[np.clip(np.floor(pace * (t - wait)).astype(int), 0, len(old) - 1)])
+
+
+def _detour(positions: np.ndarray, speeds: Optional[np.ndarray], headings: np.ndarray, chosen: np.ndarray,
+            start: np.ndarray, k: int, need: np.ndarray, steps: int, clearance: Callable, dt: float) -> bool:
+    """In place, agent k's chosen plan bent round the chosen plans it overlaps in its first `steps`: at the
+    deepest overlap out to touching plus DETOUR_MARGIN (`bend`, within its sideways-speed limit), up to
+    DETOUR_BENDS times, where that clears them all without taking it closer to an obstacle than its disc
+    plus DETOUR_MARGIN (or than the plan was); False where it does not, and for an agent standing in the
+    plan. So a walker steps round one standing in its way (yielding, or halted) where none of its samples
+    does, instead of yielding in turn: in the scene's last plan, executed whole, both would stand to the
+    end (the demo, seed 0: two agents jammed 1.5 m apart for the last 4 s)."""
+    pos, head = positions[k, chosen[k]].copy(), headings[k, chosen[k]].copy()
+    if np.linalg.norm(pos[steps - 1] - start[k]) < DETOUR_WALKING:  # standing (at its spot, waiting): stays
+        return False
+    others = np.delete(np.arange(len(chosen)), k)
+    theirs, room = positions[others, chosen[others], :steps], need[k, others]
+    safe = np.minimum(clearance(pos), need[k, k] / 2 + DETOUR_MARGIN)
+    for _ in range(DETOUR_BENDS):
+        short = room[:, None] - np.linalg.norm(pos[None, :steps] - theirs, axis=-1)  # (N - 1, steps)
+        if (short <= 0).all():
+            break
+        o, m = np.unravel_index(np.argmax(short), short.shape)
+        away = pos[m] - theirs[o, m]
+        if np.linalg.norm(away) < 1e-6:  # on the other's centre: to the walker's left
+            step = pos[m] - (pos[m - 1] if m else start[k])
+            away = np.array([-step[1], step[0]]) if np.linalg.norm(step) > 1e-9 else np.array([1.0, 0.0])
+        before = pos.copy()
+        target = theirs[o, m] + away / np.linalg.norm(away) * (room[o] + DETOUR_MARGIN)
+        bend(pos, head, start[k], float(head[0]), target, int(m), dt)
+        if np.array_equal(before, pos):  # too far to bend in time
+            return False
+    if (np.linalg.norm(pos[None, :steps] - theirs, axis=-1) < room[:, None]).any() or (clearance(pos) < safe).any():
+        return False
+    positions[k, chosen[k]], headings[k, chosen[k]] = pos, head
+    if speeds is not None:
+        speeds[k, chosen[k]] = path_speeds(start[k], pos, dt)
+    return True
 
 
 def _yield(positions: np.ndarray, speeds: Optional[np.ndarray], chosen: np.ndarray, start: np.ndarray, k: int,
