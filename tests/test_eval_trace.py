@@ -149,6 +149,10 @@ def test_command_line_flags_become_typed_options(tmp_path):
     assert isinstance(options, T1.Table1Options) and options.rows == ("none", "all") and not options.orca
     assert options.steps == 100 and options.cache == tmp_path / "c.npz" and options.selection == "scene"
     assert [j[2] for j in T1._jobs(options.rows)] == ["none"] + ["all three"] * 3
+    only = cli.trace_options(cli.trace_parser().parse_args(["--table", "orca", "--rows", "none,all", "--methods", "TRACE"]))
+    assert [(j[0], j[2]) for j in T1._jobs(only.rows, only.methods)] == [("TRACE", "none"), ("TRACE", "all three")]
+    with pytest.raises(ValueError, match="TRACE-Filtre"):
+        T1._jobs(None, ("TRACE-Filtre",))
     with pytest.raises(FrozenInstanceError):
         options.steps = 10
     real = cli.trace_options(cli.trace_parser().parse_args(["--table", "real", "--cfg-weights=-0.5",

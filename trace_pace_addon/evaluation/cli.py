@@ -70,6 +70,7 @@ def trace_parser() -> argparse.ArgumentParser:
     p.add_argument("--selection", choices=("scene", "joint"), default="scene",
                    help="with agent avoidance or groups: one sample index per scene (the reference) or a joint choice")
     p.add_argument("--rows", help="orca: only these guidance rows (comma-separated: none,obstacle,agent,waypoint,all)")
+    p.add_argument("--methods", help="orca: only these methods (comma-separated: TRACE,TRACE-Filter,TRACE-Noisy)")
     p.add_argument("--no-orca", action="store_true", help="orca: skip the ORCA baseline row")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1)
@@ -85,7 +86,8 @@ def trace_options(args: argparse.Namespace):
                   guidance_weights=args.guidance_weights, selection=args.selection, scenes=args.scenes, seed=args.seed)
     if args.table == "orca":
         return Table1Options(**common, cache=Path(args.cache), orca_scenes=Path(args.orca_scenes), w=args.w,
-                             rows=_items(args.rows) if args.rows else None, orca=not args.no_orca)
+                             rows=_items(args.rows) if args.rows else None,
+                             methods=_items(args.methods) if args.methods else None, orca=not args.no_orca)
     return Table2Options(**common, cache_dir=CACHE, mixed_weights=args.mixed_weights,
                          split_weights=args.split_weights or None, splits=tuple(args.splits.split(",")),
                          models=_items(args.models) if args.models else None,

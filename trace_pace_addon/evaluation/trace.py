@@ -34,6 +34,7 @@ class Table1Options(SamplingOptions):
     orca_scenes: Path  # its scenes (scenes_test.npz): obstacle polygons and the ORCA baseline's start
     w: float = 0.0  # classifier-free weight
     rows: Optional[tuple[str, ...]] = None  # only these guidance rows (none, obstacle, agent, waypoint, all)
+    methods: Optional[tuple[str, ...]] = None  # only these of METHODS' names (TRACE, TRACE-Filter, TRACE-Noisy)
     orca: bool = True  # the ORCA baseline row
 
 
@@ -68,11 +69,17 @@ def orca_row(scenes: list[EvalScene], scene_file: Path, progress: Progress) -> t
     return positions, headings, skipped
 
 
-def _jobs(rows: Optional[tuple[str, ...]]) -> list[tuple]:
+def _jobs(rows: Optional[tuple[str, ...]], methods: Optional[tuple[str, ...]] = None) -> list[tuple]:
+    unknown = set(methods or ()) - {m for m, _ in METHODS}
+    if unknown:
+        raise ValueError(f"eval trace --methods: unknown {', '.join(sorted(unknown))} "
+                         f"(expected some of {', '.join(m for m, _ in METHODS)})")
     jobs = [("TRACE", "none", "none", set())] + [(m, mode, g, kinds) for g, kinds in GUIDANCE_ROWS[1:]
                                                  for m, mode in METHODS]
     if rows:
         jobs = [j for j in jobs if j[2].split()[0] in set(rows)]
+    if methods:
+        jobs = [j for j in jobs if j[0] in set(methods)]
     return jobs
 
 
@@ -82,7 +89,7 @@ def table_orca(options: Table1Options, progress: Progress) -> str:
     scenes = with_obstacles(load_eval_scenes(Path(options.cache), options.scenes), Path(options.orca_scenes))
     weights = guidance_weights(options.guidance_weights, options.steps)
     opts = options.sampler(options.w)
-    jobs = _jobs(options.rows)
+    jobs = _jobs(options.rows, options.methods)
     rows, timings = [], []
     for j, (method, mode, gname, kinds) in enumerate(jobs):
         t0 = time.perf_counter()
