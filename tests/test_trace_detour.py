@@ -50,3 +50,19 @@ def test_without_a_clearance_check_separate_does_not_detour():
     P.separate(positions, np.zeros((2, 1)), np.array([0, 0]), RADII, steps=40, start=start, speeds=speeds,
                headings=headings)
     assert np.abs(positions[0, 0, :, 1] - 0.3).max() < 1e-9
+
+
+def test_the_planner_detours_kinematic_plans_only(monkeypatch):
+    """With physics (halt_touching) bent plans cost contacts, so the planner gives separate no clearance."""
+    from trace_pace_addon.crowd_state import CrowdState
+    from test_value_guidance_default import small_scene
+    given = []
+    original = P.separate
+
+    def recording(*args, **kw):
+        given.append(kw.get("clearance"))
+        return original(*args, **kw)
+    monkeypatch.setattr(P, "separate", recording)
+    for touching in (False, True):
+        P.TracePlanner(options={"halt_touching": touching}).plan(CrowdState.start(small_scene()))
+    assert callable(given[0]) and given[1] is None

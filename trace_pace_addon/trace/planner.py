@@ -678,10 +678,13 @@ class TracePlanner:
         if guided and scene.guidance.agent_avoidance and self.locked is None:
             off = result.losses.get("obstacle_avoidance")
             allowed = None if off is None else off <= off[np.arange(len(off)), result.chosen][:, None]
+            # detours for kinematic plans only: with physics they cost contacts (eval system, 10 scenes per
+            # setting, failed of 300: crowd 6 -> 12, terrain 17 -> 21, obstacles 24 -> 28; the demo's bodies
+            # arrived closer, mean end 1.71 -> 1.27 m over 20 seeds; docs/results/system.md, session 14)
             result.chosen = separate(result.positions, sum(result.losses.values()), result.chosen, scene.radii(), allowed,
                                      executed_steps(scene.duration, state.time, dt, horizon), start=start,
                                      speeds=result.speeds, headings=result.headings, halt_touching=self.halt_touching,
-                                     clearance=memory.walkable.clearance, dt=dt)
+                                     clearance=None if self.halt_touching else memory.walkable.clearance, dt=dt)
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
@@ -837,9 +840,9 @@ def _detour(positions: np.ndarray, speeds: Optional[np.ndarray], headings: np.nd
     deepest overlap out to touching plus DETOUR_MARGIN (`bend`, within its sideways-speed limit), up to
     DETOUR_BENDS times, where that clears them all without taking it closer to an obstacle than its disc
     plus DETOUR_MARGIN (or than the plan was); False where it does not, and for an agent standing in the
-    plan. So a walker steps round one standing in its way (yielding, or halted) where none of its samples
-    does, instead of yielding in turn: in the scene's last plan, executed whole, both would stand to the
-    end (the demo, seed 0: two agents jammed 1.5 m apart for the last 4 s)."""
+    plan. So a walker steps round one in its way where none of its samples does, instead of waiting or
+    stopping (the dense plaza's crossing flows stopped each other in its middle: bench/scenes/plaza_dense.json,
+    seed 0, 35 -> 42 of 44 arrived, 7 -> 1 colliding pairs; docs/results/trace_authored.md, session 14)."""
     pos, head = positions[k, chosen[k]].copy(), headings[k, chosen[k]].copy()
     if np.linalg.norm(pos[steps - 1] - start[k]) < DETOUR_WALKING:  # standing (at its spot, waiting): stays
         return False
