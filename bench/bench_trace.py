@@ -9,7 +9,7 @@ printed at the start and after each setting: times measured while the machine is
 the process's CPU time beside them depends less on the load (on idle cores the wall time is at least CPU
 time / threads).
 
-    python bench/bench_trace.py [--threads 2] [--steps-fast 10] [--repeat 2] [--all] [--only "NAME;NAME"]
+    python bench/bench_trace.py [--threads 2] [--steps-fast 10] [--repeat 2] [--all] [--only "NAME;NAME"] [--weights W]
 """
 from __future__ import annotations
 
@@ -95,6 +95,8 @@ def main(argv=None) -> int:
     p.add_argument("--skip-faithful-architecture", action="store_true")
     p.add_argument("--all", action="store_true", help="also the faithful architecture at 100 steps (minutes)")
     p.add_argument("--only", help="semicolon-separated setting names to run (default: all)")
+    p.add_argument("--weights", help="plan with these TRACE weights (a config.json beside them) instead of the "
+                                     "bundled ones, e.g. a larger model's (the names still say 'bundled')")
     p.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one JSON setting in this process
     args = p.parse_args(argv)
     if args.one:
@@ -129,6 +131,8 @@ def main(argv=None) -> int:
           f"load average at start {os.getloadavg()[0]:.2f}")
     for s in settings:
         s = {"threads": args.threads, "repeat": args.repeat, **s}
+        if args.weights and not s.get("faithful_architecture"):
+            s["weights"] = str(Path(args.weights).resolve())
         out = subprocess.run([sys.executable, __file__, "--one", json.dumps(s)], capture_output=True, text=True, cwd=REPO)
         if out.returncode:
             print(f"{s['name']}: failed\n{out.stderr[-2000:]}")
