@@ -849,8 +849,9 @@ def _detour(positions: np.ndarray, speeds: Optional[np.ndarray], headings: np.nd
     others = np.delete(np.arange(len(chosen)), k)
     theirs, room = positions[others, chosen[others], :steps], need[k, others]
     safe = np.minimum(clearance(pos), need[k, k] / 2 + DETOUR_MARGIN)
+    depth = lambda: room[:, None] - np.linalg.norm(pos[None, :steps] - theirs, axis=-1)  # (N - 1, steps)
     for _ in range(DETOUR_BENDS):
-        short = room[:, None] - np.linalg.norm(pos[None, :steps] - theirs, axis=-1)  # (N - 1, steps)
+        short = depth()
         if (short <= 0).all():
             break
         o, m = np.unravel_index(np.argmax(short), short.shape)
@@ -858,12 +859,10 @@ def _detour(positions: np.ndarray, speeds: Optional[np.ndarray], headings: np.nd
         if np.linalg.norm(away) < 1e-6:  # on the other's centre: to the walker's left
             step = pos[m] - (pos[m - 1] if m else start[k])
             away = np.array([-step[1], step[0]]) if np.linalg.norm(step) > 1e-9 else np.array([1.0, 0.0])
-        before = pos.copy()
         target = theirs[o, m] + away / np.linalg.norm(away) * (room[o] + DETOUR_MARGIN)
-        bend(pos, head, start[k], float(head[0]), target, int(m), dt)
-        if np.array_equal(before, pos):  # too far to bend in time
+        if not bend(pos, head, start[k], float(head[0]), target, int(m), dt):  # too far to bend in time
             return False
-    if (np.linalg.norm(pos[None, :steps] - theirs, axis=-1) < room[:, None]).any() or (clearance(pos) < safe).any():
+    if (depth() > 0).any() or (clearance(pos) < safe).any():
         return False
     positions[k, chosen[k]], headings[k, chosen[k]] = pos, head
     if speeds is not None:
@@ -1031,13 +1030,14 @@ def settle(pos: np.ndarray, head: np.ndarray, start: np.ndarray, heading: float,
 
 
 def bend(pos: np.ndarray, head: np.ndarray, start: np.ndarray, heading: float, target: np.ndarray, k: int,
-         dt: float = 0.1) -> None:
+         dt: float = 0.1) -> bool:
     """In place: shift the path smoothly so that step k lies on `target` (the shift eases in from the start
     and fades out over BEND_FADE steps after k), where the miss is within SNAP_RADIUS and needs no more
-    than MAX_BEND m/s of sideways speed (a larger one is left to the next plans); headings follow the motion."""
+    than MAX_BEND m/s of sideways speed (a larger one is left to the next plans); headings follow the motion.
+    Returns whether it bent."""
     miss = target - pos[k]
     if np.linalg.norm(miss) > min(SNAP_RADIUS, MAX_BEND * (k + 1) * dt):
-        return
+        return False
     t = np.arange(len(pos))
     smooth = lambda u: np.clip(u, 0, 1) ** 2 * (3 - 2 * np.clip(u, 0, 1))
     weight = np.where(t <= k, smooth((t + 1) / (k + 1)), 1 - smooth((t - k) / BEND_FADE))
@@ -1048,3 +1048,4 @@ def bend(pos: np.ndarray, head: np.ndarray, start: np.ndarray, heading: float, t
         if math.hypot(dx, dy) > MOVING:
             last = math.atan2(dy, dx)
         head[j] = last
+    return True
