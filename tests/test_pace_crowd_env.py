@@ -74,3 +74,26 @@ def test_a_tiny_run_with_a_crowd_worker_logs_its_body_contacts(tmp_path):
     train(config, tmp_path)
     rows = list(csv.DictReader((tmp_path / "progress.csv").open()))
     assert len(rows) == 2 and all(float(r["body_contacts_per_10s"]) >= 0 for r in rows)  # logged, not blank
+
+
+def test_obstacle_worlds_put_boxes_in_every_crowds_square_that_plans_go_round_and_contacts_end_episodes():
+    from shapely.geometry import Point, Polygon
+
+    env = TrackingEnv(EnvConfig(num_envs=4, clips_per_body=1, clip_seconds=4.0, crowd=2, crowd_clearance=0.4,
+                                obstacles=2, seed=3))
+    assert [len(g) for g in env.crowd_obstacles] == [2, 2]
+    for g, group in enumerate(env.crowd_obstacles):
+        boxes = [Polygon(o) for o in group]
+        assert all(abs(b.centroid.x - g * CROWD_SPACING) < 3.5 for b in boxes)
+        for member in (2 * g, 2 * g + 1):  # the plans keep the ORCA disc off the boxes
+            path = env.bank.plan_positions[env.clips_of[member][0]]
+            assert min(b.distance(Point(p)) for b in boxes for p in path) > 0.4 - 0.05
+    env.reset()
+    # push body 0 into its crowd's first box: a contact above 50 N with an obstacle ends its episode
+    pos, quat, hinges = (x.copy() for x in env.state()[:3])
+    centre = Polygon(env.crowd_obstacles[0][0]).centroid
+    env.world.set_state(0, (centre.x, centre.y, pos[0, 2]), quat[0], hinges[0])
+    _, _, term, _, info = env.step(np.zeros((4, env.ACT_SIZE), np.float32))
+    assert info["hit_obstacle"][0] and term[0] and not info["hit_obstacle"][2:].any()
+    with pytest.raises(ValueError, match="obstacles: 2 needs crowd worlds"):
+        EnvConfig(num_envs=4, obstacles=2).check()

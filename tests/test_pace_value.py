@@ -85,13 +85,15 @@ def test_nearest_other_reads_the_closest_agent_per_point_in_the_heading_frame():
     assert (alone == 0).all()
 
 
-def _value_file(tmp_path, others: bool, name="value.pt"):
+def _value_file(tmp_path, others: bool, name="value.pt", obstacles: bool = False):
     torch.manual_seed(0)
-    v = TaskValue(others=others)
+    v = TaskValue(others=others, obstacles=obstacles)
     path = tmp_path / name
     data = {"model": v.state_dict(), "hidden": list(v.hidden), "info": "{}"}
     if others:  # files from before the value read other agents have no "others" key
         data["others"] = True
+    if obstacles:  # nor, from before it read obstacles, an "obstacles" key
+        data["obstacles"] = True
     torch.save(data, path)
     return path
 
@@ -127,12 +129,40 @@ def test_fitting_features_read_the_other_member_of_each_crowd_and_nobody_for_bod
     from trace_pace_addon.pace.env import EnvConfig, TrackingEnv
     env = TrackingEnv(EnvConfig(num_envs=4, clips_per_body=1, crowd=2, crowd_clearance=0.3, seed=0))
     env.reset()
-    f = value._env_features(env)
-    assert f.shape == (4, value.FEATURES + value.OTHER_FEATURES)
+    f = value._env_features(env, value.ObstacleEdges())
+    assert f.shape == (4, value.FEATURES + value.OTHER_FEATURES + value.OBSTACLE_FEATURES)
+    assert (f[:, value.FEATURES + value.OTHER_FEATURES:] == 0).all()  # a world without obstacles
     pts = value.plan_points(env)
     for a, b in ((0, 1), (1, 0), (2, 3), (3, 2)):  # crowds {0, 1} and {2, 3}
         d = np.linalg.norm(pts[a] - pts[b], axis=-1)
-        np.testing.assert_allclose(f[a, value.FEATURES::3], np.exp(-(d / NEAR) ** 2), atol=1e-5)
+        np.testing.assert_allclose(f[a, value.FEATURES:value.FEATURES + value.OTHER_FEATURES:3], np.exp(-(d / NEAR) ** 2), atol=1e-5)
     alone = TrackingEnv(EnvConfig(num_envs=2, clips_per_body=1, seed=0))
     alone.reset()
-    assert (value._env_features(alone)[:, value.FEATURES:] == 0).all()
+    assert (value._env_features(alone, value.ObstacleEdges())[:, value.FEATURES:] == 0).all()
+
+
+def test_nearest_obstacle_reads_the_closest_footprint_edge_per_point_in_the_heading_frame():
+    edges = value.ObstacleEdges([[[1.0, -1.0], [3.0, -1.0], [3.0, 1.0], [1.0, 1.0]],  # a box 1 m ahead along +x
+                                 [[-10.0, -10.0], [-9.0, -10.0], [-9.0, -9.0]]])  # a triangle far away
+    points = torch.tensor([[[0.0, 0.0], [2.0, 0.0], [2.0, 0.9], [0.0, 3.0]]])  # before, inside, inside, beside
+    facing_y = torch.tensor([np.pi / 2])
+    f = value.nearest_obstacle(points, edges, torch.cos(facing_y), torch.sin(facing_y))[0]
+    d = torch.tensor([1.0, 0.0, 0.0, np.hypot(1.0, 2.0)])  # inside a footprint counts as touching it
+    torch.testing.assert_close(f[:, 0], torch.exp(-(d / NEAR) ** 2).float())
+    # the box lies along world +x, which is to the right (local -y) of a body facing +y
+    torch.testing.assert_close(f[0, 1:], f[0, 0] / np.sqrt(1.01) * torch.tensor([0.0, -1.0]), atol=1e-6, rtol=0)
+    assert (value.nearest_obstacle(points, value.ObstacleEdges(), torch.ones(1), torch.zeros(1)) == 0).all()
+
+
+def test_a_value_that_reads_obstacles_is_differentiable_in_the_plan_and_sees_the_scenes_obstacles(tmp_path):
+    path = _value_file(tmp_path, others=True, obstacles=True)
+    box = np.array([[1.0, -1.5], [4.0, -1.5], [4.0, -0.5], [1.0, -0.5]])  # beside agent 1's line (y = 0), 0.5 m off
+    guide = ValueGuidance(path, obstacles=[box])
+    plans = _plans()
+    v = guide(plans)
+    v.sum().backward()
+    assert torch.isfinite(plans.positions.grad).all() and plans.positions.grad[1].abs().sum() > 0
+    open_ground = ValueGuidance(path)
+    assert not torch.allclose(open_ground(_plans()), v.detach())
+    far = ValueGuidance(path, obstacles=[box + (0.0, -60.0)])  # too far to be read
+    torch.testing.assert_close(open_ground(_plans()), far(_plans()))

@@ -168,7 +168,7 @@ def with_value_guidance(scene: CrowdScene, planner: str, motion: str, planner_op
         raise PipelineError(f"value guidance: {DEFAULT_VALUE} not found (make it with `python -m "
                             "trace_pace_addon train pace-value --out assets/pace/value.pt`)")
     options["value_fn"] = ValueGuidance(DEFAULT_VALUE, Heightfield.from_terrain(scene.terrain)
-                                        if scene.terrain is not None else None)
+                                        if scene.terrain is not None else None, [o.polygon for o in scene.obstacles])
     return options
 
 

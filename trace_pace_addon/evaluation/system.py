@@ -80,8 +80,8 @@ def run_system(options: SystemEvalOptions, progress=print) -> list[dict]:
                 if row == "trace_none":
                     planner_options["guidance_mode"] = "none"
                 if row in ("trace_value", "trace_all_value"):
-                    planner_options["value_fn"] = ValueGuidance(options.value or DEFAULT_VALUE,
-                                                                 setting.heightfield)
+                    planner_options["value_fn"] = ValueGuidance(options.value or DEFAULT_VALUE, setting.heightfield,
+                                                                 [o.polygon for o in setting.obstacles])
                 result = pipeline.run_pipeline(scene, "orca" if row == "orca" else "trace", "physics",
                                                planner_options=planner_options or None, policy=options.policy,
                                                clearance=options.clearance, speed_cap=options.cap())

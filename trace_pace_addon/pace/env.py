@@ -23,9 +23,9 @@ from ..motion.skeleton import JOINT_NAMES, quat_conj, quat_mul, quat_rotate, qua
 from ..motion.database import heading_of
 from .amp import pose_features
 from .humanoid import NUM_HINGES, SUBSTEPS, pelvis_quaternion
-from .reference import ReferenceBank, make_bank, random_shapes
+from .reference import CROWD_SPACING, ReferenceBank, crowd_obstacles, make_bank, random_shapes
 from .terrains import TILE, training_terrain
-from .world import World, build_world
+from .world import Obstacle3D, World, build_world
 
 ACTION_SCALE = 0.3
 TERMINATE_DISTANCE = 0.5  # m, pelvis from the reference pelvis
@@ -76,12 +76,17 @@ class EnvConfig:
     # another body ends the episode, as PACER's termination does
     crowd: int = 0
     crowd_clearance: float = 0.5  # the crowds' ORCA disc radius (reference.crowd_paths); smaller: closer passes
+    # crowd worlds only: this many box obstacles in each crowd's square (reference.crowd_obstacles, fixed for
+    # the world), which its plans go round at crowd_clearance; a contact above 50 N with one ends the episode
+    obstacles: int = 0
     seed: int = 0
 
     def check(self) -> None:
         if self.crowd and (self.num_envs % self.crowd or self.terrain_tiles):
             raise ValueError(f"crowd: {self.crowd} must divide num_envs ({self.num_envs}), on flat ground "
                              f"(terrain_tiles 0, not {self.terrain_tiles})")
+        if self.obstacles and not self.crowd:
+            raise ValueError(f"obstacles: {self.obstacles} needs crowd worlds (crowd > 0)")
 
 
 class Tracker:
@@ -214,8 +219,12 @@ class TrackingEnv(Tracker):
         shapes = random_shapes(self.rng, config.num_envs)
         terrain = training_terrain(self.rng, config.terrain_tiles) if config.terrain_tiles else None
         self.shapes = shapes
+        groups = config.num_envs // max(config.crowd, 1)
+        self.crowd_obstacles = [crowd_obstacles(self.rng, config.obstacles, (g * CROWD_SPACING, 0.0))
+                                for g in range(groups)] if config.obstacles else []
         spread = np.c_[np.arange(config.num_envs) * 2.0, np.zeros((config.num_envs, 2))]  # apart until placed
-        world = build_world(shapes, spread, heightfield=terrain, collide_agents=config.crowd > 0)
+        world = build_world(shapes, spread, heightfield=terrain, collide_agents=config.crowd > 0,
+                            obstacles=[Obstacle3D(o, 2.0) for group in self.crowd_obstacles for o in group])
         self.world = world
         super().__init__(world, self._make_bank(), shapes, assist=1.0, cap_scales=config.assist_cap_scales)
         self.clips_of = [np.flatnonzero(self.bank.owner == k) for k in range(config.num_envs)]
@@ -231,7 +240,7 @@ class TrackingEnv(Tracker):
             starts = self.rng.uniform(-half, half, (len(self.shapes), 2))
         return make_bank(self.shapes, c.clips_per_body, self.rng, c.clip_seconds, c.max_speed,
                          height_at=hf.height_at if c.terrain_tiles else None, starts=starts, crowd=c.crowd,
-                         crowd_clearance=c.crowd_clearance)
+                         crowd_clearance=c.crowd_clearance, crowd_obstacles=self.crowd_obstacles)
 
     def refresh_clips(self) -> None:
         """New random paths for the same bodies."""
@@ -271,11 +280,12 @@ class TrackingEnv(Tracker):
         fell = contacts.fallen | self.collapsed()
         reward, far = self._reward(fell)
         hit = contacts.agent  # never where bodies are alone: their worlds do not collide them
-        terminated = fell | far | hit
+        terminated = fell | far | hit | contacts.obstacle
         ended = self.frame >= self.bank.frames - 1
         # a crowd's clip ends for all its bodies at once; a body alone also ends at the episode limit
         truncated = ~terminated & (ended if self.config.crowd else ended | (self.age >= MAX_EPISODE))
-        info = {"assist_force": self.last_assist_force.copy(), "fell": fell, "far": far, "hit_agent": hit}
+        info = {"assist_force": self.last_assist_force.copy(), "fell": fell, "far": far, "hit_agent": hit,
+                "hit_obstacle": contacts.obstacle}
         if self.config.style_features:  # the frame this step ended in, before any reset replaces it
             info["style_frame"] = self.pose_features()
         done = terminated | truncated

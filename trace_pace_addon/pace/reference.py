@@ -51,30 +51,52 @@ def random_paths(rng: np.random.Generator, count: int, seconds: float = 10.0, ma
     return pos, head
 
 
+def crowd_obstacles(rng: np.random.Generator, count: int, centre=(0.0, 0.0), half: float = 3.5) -> list[list]:
+    """`count` box footprints (sides 1-2.5 m) inside a crowd's square of side 2 `half` round `centre`, their
+    centres at least 2.5 m apart, so that the crowd's ORCA plans pass between and round them."""
+    boxes: list[np.ndarray] = []
+    while len(boxes) < count:
+        c = rng.uniform(-half + 1.0, half - 1.0, 2)
+        if all(np.linalg.norm(c - b[:2]) > 2.5 for b in boxes):
+            boxes.append(np.r_[c, rng.uniform(1.0, 2.5, 2)])
+    x, y = centre
+    return [[[x + cx - w / 2, y + cy - h / 2], [x + cx + w / 2, y + cy - h / 2], [x + cx + w / 2, y + cy + h / 2],
+             [x + cx - w / 2, y + cy + h / 2]] for cx, cy, w, h in boxes]
+
+
 def crowd_paths(rng: np.random.Generator, count: int, seconds: float = 10.0, centre=(0.0, 0.0),
-                half: float = 3.5, clearance: float = 0.5, max_speed: float = 1.8) -> tuple[np.ndarray, np.ndarray]:
+                half: float = 3.5, clearance: float = 0.5, max_speed: float = 1.8,
+                obstacles: Sequence = ()) -> tuple[np.ndarray, np.ndarray]:
     """(count, T, 2) positions and (count, T) headings at 10 Hz: ORCA plans of `count` agents that start
     1.2 m apart in a square of side 2 `half` round `centre` and cross it to the far side, discs of
     `clearance` (0.5 m: the physics planning clearance when the tracker run started on crowds, a little
     under today's, clearance.py), so that bodies pass one another at least as closely as the product's
-    plans let them."""
+    plans let them. `obstacles`: footprints (world coordinates) that the plans go round at the same
+    clearance; starts and goals lie 0.8 m off them."""
+    from shapely.geometry import Point, Polygon
+
     from ..orca import plan_orca
     from ..scene import CrowdScene
 
+    c = np.asarray(centre, float)
+    shapes = [Polygon(o) for o in obstacles]
+    free = lambda p: all(s.distance(Point(c + p)) > 0.8 for s in shapes)  # noqa: E731
     starts: list[np.ndarray] = []
     while len(starts) < count:
         p = rng.uniform(-half, half, 2)
-        if all(np.linalg.norm(p - q) > 1.2 for q in starts):
+        if free(p) and all(np.linalg.norm(p - q) > 1.2 for q in starts):
             starts.append(p)
-    c = np.asarray(centre, float)
     agents = []
     for i, p in enumerate(starts):
-        goal = -p * rng.uniform(1.0, 1.6) + rng.uniform(-1.5, 1.5, 2)
+        for _ in range(100):  # across the square, off the obstacles
+            goal = -p * rng.uniform(1.0, 1.6) + rng.uniform(-1.5, 1.5, 2)
+            if free(goal):
+                break
         agents.append({"id": f"a{i}", "position": (c + p).tolist(), "heading": float(rng.uniform(-np.pi, np.pi)),
                        "speed": float(rng.uniform(0.8, max_speed)), "waypoints": [{"position": (c + goal).tolist()}],
                        "body": {"radius": clearance}})
     scene = CrowdScene.from_dict({"version": 1, "duration": seconds, "fps": 30, "seed": int(rng.integers(1 << 30)),
-                                  "agents": agents})
+                                  "agents": agents, "obstacles": [{"polygon": o, "height": 2.0} for o in obstacles]})
     return plan_orca(scene)
 
 
@@ -126,12 +148,14 @@ def _angular_velocity_body(q: np.ndarray, dt: float) -> np.ndarray:
 
 def make_bank(shapes: Sequence[BodyShape], clips_per_body: int, rng: np.random.Generator, seconds: float = 10.0,
               max_speed: float = 3.0, height_at: Optional[Callable] = None,
-              starts: Optional[np.ndarray] = None, crowd: int = 0, crowd_clearance: float = 0.5) -> ReferenceBank:
+              starts: Optional[np.ndarray] = None, crowd: int = 0, crowd_clearance: float = 0.5,
+              crowd_obstacles: Sequence = ()) -> ReferenceBank:
     """Random paths for every body, animated with the body's own proportions (motion matching + foot IK).
 
     `crowd` > 0: the bodies in crowds of that many (bodies k * crowd ... (k + 1) * crowd - 1), each crowd's
     clip j being one `crowd_paths` scene walked together, round its own centre CROWD_SPACING apart; body
-    b's clip j is then bank clip b * clips_per_body + j, as without crowds."""
+    b's clip j is then bank clip b * clips_per_body + j, as without crowds. `crowd_obstacles`: per crowd,
+    the footprints its plans go round (none given: open squares)."""
     owner = np.repeat(np.arange(len(shapes)), clips_per_body)
     start = np.zeros((len(shapes), 2)) if starts is None else np.asarray(starts, float)
     if crowd:
@@ -141,7 +165,8 @@ def make_bank(shapes: Sequence[BodyShape], clips_per_body: int, rng: np.random.G
             members = slice(g * crowd, (g + 1) * crowd)
             for j in range(clips_per_body):
                 paths[members, j], heads[members, j] = crowd_paths(
-                    rng, crowd, seconds, centre=(g * CROWD_SPACING, 0.0), clearance=crowd_clearance)
+                    rng, crowd, seconds, centre=(g * CROWD_SPACING, 0.0), clearance=crowd_clearance,
+                    obstacles=crowd_obstacles[g] if len(crowd_obstacles) else ())
         paths, heads = paths.reshape(-1, *paths.shape[2:]), heads.reshape(-1, heads.shape[-1])
     else:
         paths, heads = [], []

@@ -1,20 +1,21 @@
-"""The task value V(plan, terrain, others): how well the physics tracker will follow a plan, for TRACE's
+"""The task value V(plan, terrain, others, obstacles): how well the physics tracker will follow a plan, for TRACE's
 value guidance.
 
 PACER guides TRACE with its critic's value of the planned trajectory. Our tracker's critic sees the kinematic
 reference, not the plan, so the value is its own small network, fitted to the tracker's returns: the
 features are PACER's trajectory observation (10 future plan points 0.5 s apart, in the heading frame of
 the body), the terrain height under each of them relative to the ground under the body and, as PACER's
-crowd variant sees other agents in its height map, the nearest other agent's plan at each of those
-times; the target is the normalised discounted return (1 - gamma) sum gamma^k r_k of the tracker from
-that state, in [0, 1]. It is fitted on procedural terrain (bodies alone) and on crowds of bodies that
-collide, walking ORCA plans at several clearances so that some pass too close and touch.
+crowd variant sees other agents and obstacles in its height map, the nearest other agent's plan at each
+of those times and the nearest obstacle footprint edge to each point; the target is the normalised
+discounted return (1 - gamma) sum gamma^k r_k of the tracker from that state, in [0, 1]. It is fitted on
+procedural terrain (bodies alone), on crowds of bodies that collide, and on such crowds walking round box
+obstacles, their ORCA plans at several clearances so that some pass too close and touch.
 
     python -m trace_pace_addon train pace-value --policy assets/pace/tracker.pt --out assets/pace/value.pt
 
-`ValueGuidance(path, heightfield)` is the `value_fn` of the TRACE planner: plans (N, S, T, 2) at 10 Hz ->
-V (N, S), differentiable with respect to the plans (through the points, the terrain lookup and the
-distances between agents' plans of the same sample).
+`ValueGuidance(path, heightfield, obstacles)` is the `value_fn` of the TRACE planner: plans (N, S, T, 2) at 10 Hz ->
+V (N, S), differentiable with respect to the plans (through the points, the terrain lookup, the
+distances between agents' plans of the same sample and the distances to the scene's obstacles).
 """
 from __future__ import annotations
 
@@ -37,27 +38,41 @@ POINTS = 10
 SPACING = 0.5  # seconds between plan points (PACER's trajectory observation)
 FEATURES = 3 * POINTS
 OTHER_FEATURES = 3 * POINTS
-NEAR = 1.0  # m: the nearest other agent's closeness at a plan point is exp(-(d / NEAR)^2)
+OBSTACLE_FEATURES = 3 * POINTS
+NEAR = 1.0  # m: the nearest other agent's (or obstacle's) closeness at a plan point is exp(-(d / NEAR)^2)
 GAMMA = 0.99
 
 
 class TaskValue(nn.Module):
-    """`others`: it also reads the nearest other agent per plan point (files from before it could are not)."""
+    """`others` / `obstacles`: it also reads the nearest other agent / obstacle per plan point (files from
+    before it could are not)."""
 
-    def __init__(self, hidden=(128, 128), others: bool = True):
+    def __init__(self, hidden=(128, 128), others: bool = True, obstacles: bool = True):
         super().__init__()
-        self.hidden, self.others = tuple(hidden), others
-        self.net = mlp([FEATURES + OTHER_FEATURES * others, *hidden, 1])
+        self.hidden, self.others, self.obstacles = tuple(hidden), others, obstacles
+        self.net = mlp([FEATURES + OTHER_FEATURES * others + OBSTACLE_FEATURES * obstacles, *hidden, 1])
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.net(features)).squeeze(-1)
 
 
-def features(points: torch.Tensor, heights: torch.Tensor, others: Optional[torch.Tensor] = None) -> torch.Tensor:
+def features(points: torch.Tensor, heights: torch.Tensor, others: Optional[torch.Tensor] = None,
+             obstacles: Optional[torch.Tensor] = None) -> torch.Tensor:
     """(..., 10, 2) plan points in the heading frame, (..., 10) their terrain height above the body's ground and,
-    for a value that reads them, (..., 10, 3) the nearest other agent per point (`nearest_other`)."""
-    parts = [points.flatten(-2) / 5.0, heights * 2.0] + ([others.flatten(-2)] if others is not None else [])
+    for a value that reads them, (..., 10, 3) the nearest other agent per point (`nearest_other`) and
+    (..., 10, 3) the nearest obstacle (`nearest_obstacle`)."""
+    parts = [points.flatten(-2) / 5.0, heights * 2.0] + [f.flatten(-2) for f in (others, obstacles) if f is not None]
     return torch.cat(parts, dim=-1)
+
+
+def _closeness_and_direction(off: torch.Tensor, d: torch.Tensor, cos, sin) -> torch.Tensor:
+    """(..., 10, 3): closeness exp(-(d / NEAR)^2) and closeness times the unit vector `off` (softened within
+    0.3 m) turned into the heading frame."""
+    close = torch.exp(-(d / NEAR) ** 2)
+    unit = off / torch.sqrt(d ** 2 + 0.01)[..., None]  # a unit vector beyond 0.3 m, going to 0 smoothly at 0
+    c, s = cos[..., None], sin[..., None]
+    local = torch.stack([c * unit[..., 0] + s * unit[..., 1], -s * unit[..., 0] + c * unit[..., 1]], -1)
+    return torch.cat([close[..., None], close[..., None] * local], dim=-1)
 
 
 def nearest_other(points: torch.Tensor, others: torch.Tensor, present: torch.Tensor, cos, sin) -> torch.Tensor:
@@ -71,11 +86,50 @@ def nearest_other(points: torch.Tensor, others: torch.Tensor, present: torch.Ten
     dist = dist.masked_fill(~present[..., None], 1e3)  # finite: exp(-d^2) and its gradient stay exactly 0
     d, k = dist.min(dim=-2)  # (..., 10)
     off = torch.gather(off, -3, k[..., None, :, None].expand(*k.shape[:-1], 1, k.shape[-1], 2)).squeeze(-3)
-    close = torch.exp(-(d / NEAR) ** 2)
-    unit = off / torch.sqrt(d ** 2 + 0.01)[..., None]  # a unit vector beyond 0.3 m, going to 0 smoothly at 0
-    c, s = cos[..., None], sin[..., None]
-    local = torch.stack([c * unit[..., 0] + s * unit[..., 1], -s * unit[..., 0] + c * unit[..., 1]], -1)
-    return torch.cat([close[..., None], close[..., None] * local], dim=-1)
+    return _closeness_and_direction(off, d, cos, sin)
+
+
+class ObstacleEdges:
+    """Obstacle footprints as edges, for `nearest_obstacle`: (M, 2) edge starts and ends, and (M,) which
+    footprint each edge belongs to (for the inside test)."""
+
+    def __init__(self, polygons=()):
+        starts, ends, owner = [], [], []
+        for k, poly in enumerate(polygons):
+            p = np.asarray(poly, float).reshape(-1, 2)
+            starts.append(p)
+            ends.append(np.roll(p, -1, axis=0))
+            owner.append(np.full(len(p), k))
+        self.count = len(starts)
+        cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)  # noqa: E731
+        self.a = torch.as_tensor(cat(starts, (0, 2)))
+        self.b = torch.as_tensor(cat(ends, (0, 2)))
+        self.owner = torch.as_tensor(cat(owner, (0,)), dtype=torch.long)
+
+
+def nearest_obstacle(points: torch.Tensor, edges: ObstacleEdges, cos, sin) -> torch.Tensor:
+    """The nearest obstacle at each plan point: (..., 10, 3) as `nearest_other` gives, from the distance to the
+    nearest footprint edge (0 inside a footprint: closeness 1); zeros where there are no obstacles.
+
+    points (..., 10, 2) world positions; cos, sin (...): of the heading. Differentiable in the points."""
+    if edges.count == 0:
+        return points.new_zeros(*points.shape[:-1], 3)
+    a, b = edges.a.to(points.dtype), edges.b.to(points.dtype)
+    ab = b - a  # (M, 2)
+    ap = points[..., None, :] - a  # (..., 10, M, 2)
+    t = ((ap * ab).sum(-1) / (ab ** 2).sum(-1).clamp_min(1e-12)).clamp(0, 1)
+    off = a + t[..., None] * ab - points[..., None, :]  # from the point to its nearest place on each edge
+    dist = torch.sqrt((off ** 2).sum(-1) + 1e-12)
+    d, k = dist.min(dim=-1)  # (..., 10)
+    off = torch.gather(off, -2, k[..., None, None].expand(*k.shape, 1, 2)).squeeze(-2)
+    with torch.no_grad():  # even-odd rule per footprint: a ray towards +x crosses its edges an odd number of times
+        p = points.detach()[..., None, :]
+        spans = (a[:, 1] > p[..., 1]) != (b[:, 1] > p[..., 1])
+        x_cross = a[:, 0] + (p[..., 1] - a[:, 1]) * ab[:, 0] / torch.where(ab[:, 1] == 0, 1e-12, ab[:, 1])
+        crossings = (spans & (p[..., 0] < x_cross)).to(points.dtype)
+        per_footprint = crossings @ torch.nn.functional.one_hot(edges.owner, edges.count).to(points.dtype)
+        inside = (per_footprint.remainder(2) > 0.5).any(-1)
+    return _closeness_and_direction(off, torch.where(inside, torch.zeros_like(d), d), cos, sin)
 
 
 def _torch_heights(hf: Heightfield, xy: torch.Tensor) -> torch.Tensor:
@@ -97,7 +151,7 @@ def load_value(path) -> TaskValue:
     verify_asset(path)
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-        value = TaskValue(data["hidden"], bool(data.get("others", False)))
+        value = TaskValue(data["hidden"], bool(data.get("others", False)), bool(data.get("obstacles", False)))
         value.load_state_dict(data["model"])
     except UNREADABLE as e:
         raise unreadable_asset("task value", path, e, "restore it (git checkout assets/pace) or make it with "
@@ -107,13 +161,15 @@ def load_value(path) -> TaskValue:
 
 
 class ValueGuidance:
-    """TRACE's `value_fn`: V of every sampled plan, from the body at the plan's start, facing its first heading."""
+    """TRACE's `value_fn`: V of every sampled plan, from the body at the plan's start, facing its first heading.
+    `obstacles`: the scene's footprints (XY polygons), for a value that reads them."""
 
-    def __init__(self, path, heightfield: Optional[Heightfield] = None):
+    def __init__(self, path, heightfield: Optional[Heightfield] = None, obstacles=()):
         self.value = load_value(path)
         for p in self.value.parameters():
             p.requires_grad_(False)
         self.heightfield = heightfield or Heightfield.flat()
+        self.edges = ObstacleEdges(obstacles)
 
     def __call__(self, plans) -> torch.Tensor:
         pos = plans.positions  # (N, S, T, 2), frame k at now + (k + 1) dt
@@ -133,7 +189,8 @@ class ValueGuidance:
             across = points.transpose(0, 1).unsqueeze(0).expand(n, -1, -1, -1, -1)  # (N, S, N, 10, 2)
             present = ~torch.eye(n, dtype=torch.bool)[:, None, :].expand(-1, points.shape[1], -1)
             others = nearest_other(points, across, present, c[..., 0], s[..., 0])
-        return self.value(features(local, heights, others))
+        obstacles = nearest_obstacle(points, self.edges, c[..., 0], s[..., 0]) if self.value.obstacles else None
+        return self.value(features(local, heights, others, obstacles))
 
 
 # ---------------------------------------------------------------- fitting to the tracker's returns
@@ -160,33 +217,37 @@ def plan_points(tracker: Tracker) -> np.ndarray:
     return plan[np.arange(len(idx))[:, None], idx]
 
 
-def _env_features(env: TrackingEnv) -> np.ndarray:
+def _env_features(env: TrackingEnv, edges: ObstacleEdges) -> np.ndarray:
     """Features of every env's plan from its current frame, in its body's heading frame, with the nearest
-    member of its crowd (bodies alone have none)."""
+    member of its crowd (bodies alone have none) and the nearest of the world's obstacles `edges`."""
     local, heights = trajectory_observation(env)
     n, k = env.config.num_envs, max(env.config.crowd, 1)
     points = torch.from_numpy(plan_points(env)).view(n // k, k, POINTS, 2)
     across = points.unsqueeze(1).expand(-1, k, -1, -1, -1)  # (groups, k, k, 10, 2)
     present = ~torch.eye(k, dtype=torch.bool).expand(n // k, -1, -1)
     heading = torch.from_numpy(heading_of_root(env.state()[1])).view(n // k, k)
-    others = nearest_other(points, across, present, torch.cos(heading), torch.sin(heading)).view(n, POINTS, 3)
-    return features(torch.from_numpy(local), torch.from_numpy(heights), others).numpy().astype(np.float32)
+    cos, sin = torch.cos(heading), torch.sin(heading)
+    others = nearest_other(points, across, present, cos, sin).view(n, POINTS, 3)
+    obstacles = nearest_obstacle(points, edges, cos, sin).view(n, POINTS, 3)
+    return features(torch.from_numpy(local), torch.from_numpy(heights), others,
+                    obstacles).numpy().astype(np.float32)
 
 
 def collect(policy_path, steps: int, envs: int, terrain_tiles: int, seed: int, crowd: int = 0,
-            crowd_clearance: float = 0.5):
+            crowd_clearance: float = 0.5, obstacles: int = 0):
     """Features, rewards and episode ends (steps, envs) of the tracker in one training world."""
     from .follow import load_tracker
     policy, meta = load_tracker(policy_path)
     from .train import assist_cap_scales
     env = TrackingEnv(EnvConfig(num_envs=envs, clips_per_body=4, terrain_tiles=terrain_tiles,
                                 assist_cap_scales=assist_cap_scales(meta), crowd=crowd,
-                                crowd_clearance=crowd_clearance, seed=seed))
+                                crowd_clearance=crowd_clearance, obstacles=obstacles, seed=seed))
     env.assist = float(meta.get("run_assist", meta.get("assist", 0.0)))
+    edges = ObstacleEdges([o for group in env.crowd_obstacles for o in group])
     obs = env.reset()
     feats, rewards, ends = [], [], []
     for _ in range(steps):
-        feats.append(_env_features(env))
+        feats.append(_env_features(env, edges))
         with torch.no_grad():
             action = policy.act(torch.from_numpy(obs), deterministic=True).numpy()
         obs, reward, term, trunc, _ = env.step(action)
@@ -217,7 +278,7 @@ def discounted(rewards: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def fit(feats, targets, epochs: int = 30, seed: int = 0) -> tuple[TaskValue, float]:
     torch.manual_seed(seed)
-    value = TaskValue()
+    value = TaskValue(others=True, obstacles=True)  # what _env_features gives
     x, y = torch.from_numpy(feats), torch.from_numpy(targets.astype(np.float32))
     order = torch.randperm(len(x))
     split = int(0.9 * len(x))
@@ -245,23 +306,33 @@ def main(argv=None) -> int:
     p.add_argument("--crowd", type=int, default=8, help="bodies per crowd in the crowd worlds (0: no crowd worlds)")
     p.add_argument("--crowd-clearances", default="0.3,0.4,0.5",
                    help="one crowd world per ORCA disc radius (m) of its plans: the smaller, the more bodies touch")
+    p.add_argument("--obstacles", type=int, default=3,
+                   help="box obstacles in every crowd's square of the obstacle worlds (0: no obstacle worlds)")
+    p.add_argument("--obstacle-clearances", default="0.25,0.3,0.4",
+                   help="one obstacle world (crowds walking round obstacles) per ORCA disc radius (m) of its plans")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
-    clearances = [float(c) for c in args.crowd_clearances.split(",") if c.strip()] if args.crowd else []
-    if clearances and args.envs % args.crowd:
+    radii = lambda text: [float(c) for c in text.split(",") if c.strip()] if args.crowd else []  # noqa: E731
+    clearances, obstacle_clearances = radii(args.crowd_clearances), radii(args.obstacle_clearances)
+    if not args.obstacles:
+        obstacle_clearances = []
+    if (clearances or obstacle_clearances) and args.envs % args.crowd:
         p.error(f"--envs ({args.envs}) must be a multiple of --crowd ({args.crowd})")
     torch.set_num_threads(1)
     start = time.time()
-    worlds = [dict(terrain_tiles=args.terrain_tiles)] + [dict(terrain_tiles=0, crowd=args.crowd, crowd_clearance=c)
-                                                          for c in clearances]
+    worlds = ([dict(terrain_tiles=args.terrain_tiles)]
+              + [dict(terrain_tiles=0, crowd=args.crowd, crowd_clearance=c) for c in clearances]
+              + [dict(terrain_tiles=0, crowd=args.crowd, crowd_clearance=c, obstacles=args.obstacles)
+                 for c in obstacle_clearances])
     xs, ys, touched = [], [], {}
     for k, world in enumerate(worlds):
         feats, rewards, ends = collect(args.policy, args.steps, args.envs, seed=args.seed + k, **world)
         targets, valid = discounted(rewards, ends)
         xs.append(feats[valid])
         ys.append(targets[valid])
-        if "crowd" in world:  # how often a body met another: the value's evidence about others
-            touched[world["crowd_clearance"]] = round(float((ends == FAILED).sum()) / ends.size * 300, 2)
+        if "crowd" in world:  # how often a body failed there: the value's evidence about others and obstacles
+            name = f"{'obstacles' if world.get('obstacles') else 'crowd'} {world['crowd_clearance']}"
+            touched[name] = round(float((ends == FAILED).sum()) / ends.size * 300, 2)
     x, y = np.concatenate(xs), np.concatenate(ys)
     if len(x) < MIN_SAMPLES:
         raise SystemExit(f"train pace-value: only {len(x)} returns with enough future seen; use --steps above "
@@ -271,10 +342,10 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     info = {"samples": int(len(x)), "held_out_mse": held_mse, "constant_mse": baseline, "gamma": GAMMA,
-            "crowd_failures_per_10s": touched, "minutes": round((time.time() - start) / 60, 1),
+            "failures_per_10s": touched, "minutes": round((time.time() - start) / 60, 1),
             "command": "train pace-value " + " ".join(argv or [])}
     torch.save({"model": value.state_dict(), "hidden": list(value.hidden), "others": value.others,
-                "info": json.dumps(info)}, out)
+                "obstacles": value.obstacles, "info": json.dumps(info)}, out)
     from ..assets_check import update_checksums
     update_checksums(out.parent)  # a value written into assets/ passes verify_asset on load
     print(json.dumps(info))
