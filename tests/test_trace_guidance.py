@@ -87,6 +87,22 @@ def test_obstacle_collision_zero_on_walkable_and_pushes_off_the_obstacle():
     assert before > 0 and (moved[..., 0] < 0.9).all()
 
 
+def test_obstacle_collision_costs_more_deep_inside_than_grazing_and_leads_out_by_the_nearest_side():
+    box = np.array([[1.0, -5.0], [5.0, -5.0], [5.0, 5.0], [1.0, 5.0]])  # obstacle occupies x in [1, 5]
+    walkable = G.WalkableMap(maps.WorldRaster.from_polygons([box], None, (-10, -10, 10, 10)))
+    size = torch.tensor([0.6], dtype=torch.float64)
+    heading = torch.zeros(1, 1, T, dtype=torch.float64)
+    at = lambda x: (torch.zeros(1, 1, T, 2, dtype=torch.float64) + torch.tensor([x, 0.0], dtype=torch.float64)
+                    ).requires_grad_(True)  # noqa: E731
+    grazing = G.obstacle_collision(at(0.9), heading, size, size, walkable)
+    just_in, deep = (G.obstacle_collision(at(x), heading, size, size, walkable) for x in (1.6, 2.5))
+    assert (grazing < just_in).all() and (just_in < deep).all()  # wholly off: every point counts, and depth
+    for x, out in ((1.6, -1.0), (4.2, 1.0)):  # nearer the west / east side: descent leads out that way
+        p = at(x)
+        grad, = torch.autograd.grad(G.obstacle_collision(p, heading, size, size, walkable).sum(), p)
+        assert (torch.sign(-grad[..., 0]) == out).all() and (grad[..., 1].abs() < 1e-9).all()
+
+
 def test_social_groups_keep_distance_and_leader_is_fixed():
     gen = torch.Generator().manual_seed(0)
     leader = line([0, 0], [1, 0])

@@ -195,7 +195,8 @@ def _nearest_on(on: torch.Tensor, length: torch.Tensor, width: torch.Tensor) -> 
 
 class WalkableMap:
     """Walkable lookups on a maps.WorldRaster, plus each pixel's clearance (metres to the nearest
-    non-walkable pixel) so that footprints far from any obstacle are skipped without testing 100 points."""
+    non-walkable pixel) so that footprints far from any obstacle are skipped without testing 100 points,
+    and each off pixel's depth (to the nearest walkable pixel) for footprints wholly off the walkable area."""
 
     def __init__(self, raster):
         from scipy.ndimage import distance_transform_edt
@@ -203,6 +204,35 @@ class WalkableMap:
         self.raster = raster
         walkable = raster.data[0] > 0
         self.clearance_px = distance_transform_edt(walkable) if not walkable.all() else None
+        self.depth_px = torch.from_numpy(distance_transform_edt(~walkable) / raster.ppm) if not walkable.all() else None
+
+    def outward(self, points: np.ndarray) -> np.ndarray:
+        """(..., 2) unit vectors at each point (..., 2) towards more room: up the clearance outside obstacles,
+        down the depth inside them (central differences a pixel apart; zero where the field is flat)."""
+        if self.clearance_px is None:
+            return np.zeros_like(points, dtype=np.float64)
+        h = 1.0 / self.raster.ppm
+        signed = lambda p: np.minimum(self.clearance(p), 1e3) - self.depth(torch.from_numpy(p)).numpy()  # noqa: E731
+        p = np.asarray(points, np.float64)
+        grad = np.stack([signed(p + (h, 0.0)) - signed(p - (h, 0.0)), signed(p + (0.0, h)) - signed(p - (0.0, h))], -1)
+        norm = np.linalg.norm(grad, axis=-1, keepdims=True)
+        return np.where(norm > 1e-9, grad / np.maximum(norm, 1e-9), 0.0)
+
+    def depth(self, points: torch.Tensor) -> torch.Tensor:
+        """(...) metres from each point (..., 2) into the non-walkable area (0 on the walkable area), bilinear
+        between pixel centres, so differentiable in the points (the gradient points deeper in)."""
+        if self.depth_px is None:
+            return points.new_zeros(points.shape[:-1])
+        h = self.depth_px.to(points.dtype)
+        rows, cols = h.shape
+        ppm, (ox, oy) = self.raster.ppm, self.raster.origin
+        gx = ((points[..., 0] - ox) * ppm - 0.5).clamp(0, cols - 1)
+        gy = ((points[..., 1] - oy) * ppm - 0.5).clamp(0, rows - 1)
+        c0 = gx.detach().floor().long().clamp(max=max(cols - 2, 0))
+        r0 = gy.detach().floor().long().clamp(max=max(rows - 2, 0))
+        c1, r1 = (c0 + 1).clamp(max=cols - 1), (r0 + 1).clamp(max=rows - 1)
+        fx, fy = gx - c0, gy - r0
+        return (h[r0, c0] * (1 - fx) + h[r0, c1] * fx) * (1 - fy) + (h[r1, c0] * (1 - fx) + h[r1, c1] * fx) * fy
 
     def is_walkable(self, points: np.ndarray) -> np.ndarray:
         return self.raster.is_walkable(points)
@@ -222,7 +252,11 @@ class WalkableMap:
 def obstacle_collision(positions: torch.Tensor, headings: torch.Tensor, length: torch.Tensor, width: torch.Tensor,
                        walkable: WalkableMap) -> torch.Tensor:
     """At steps where the footprint is partly off the walkable area: for every off point, the distance m to
-    the nearest on point (gradient through the on points, the off ones detached); sum of 1 - m / diagonal."""
+    the nearest on point (gradient through the on points, the off ones detached); sum of 1 - m / diagonal.
+    Where it is wholly off (no on point to pull towards: a path through the middle of a large obstacle),
+    every point counts 1 plus the centre's depth in the obstacle over the diagonal, whose gradient leads
+    out by the nearest side; without it such a step cost nothing, and the sample choice preferred walking
+    through an obstacle to grazing it."""
     out = positions.new_zeros(positions.shape[:2])
     reach = (torch.sqrt(length ** 2 + width ** 2) / 2).numpy()[:, None, None] + 2.0 / walkable.raster.ppm
     near = torch.from_numpy(walkable.clearance(positions.detach().double().numpy()) <= reach)
@@ -232,6 +266,12 @@ def obstacle_collision(positions: torch.Tensor, headings: torch.Tensor, length: 
     ln, wd = length[idx[0]], width[idx[0]]
     pts = footprint(positions[idx], headings[idx], ln, wd)  # (K, P, 2), only for steps near an obstacle
     on = torch.from_numpy(np.asarray(walkable.is_walkable(pts.detach().double().numpy()), dtype=bool))
+    diag = torch.sqrt(length ** 2 + width ** 2)[idx[0]]
+    wholly = ~on.any(-1)
+    if bool(wholly.any()):
+        inside = tuple(i[wholly] for i in idx)
+        per_step = on.shape[-1] * (1 + walkable.depth(positions[inside]) / diag[wholly])
+        out = out.index_put(inside[:2], per_step, accumulate=True)
     partly = on.any(-1) & ~on.all(-1)
     if not bool(partly.any()):
         return out
@@ -240,8 +280,7 @@ def obstacle_collision(positions: torch.Tensor, headings: torch.Tensor, length: 
     pair = _nearest_on(m_on, ln[partly], wd[partly])  # a choice, not differentiated
     nearest_on = p.gather(1, pair[..., None].expand(-1, -1, 2))
     d = _dist(nearest_on, p.detach())  # gradient through the on points only
-    diag = torch.sqrt(length ** 2 + width ** 2)[idx[0]][:, None]
-    per_step = torch.where(~m_on, 1 - d / diag, torch.zeros_like(d)).sum(-1)
+    per_step = torch.where(~m_on, 1 - d / diag[partly][:, None], torch.zeros_like(d)).sum(-1)
     return out.index_put((idx[0], idx[1]), per_step, accumulate=True)
 
 

@@ -76,6 +76,11 @@ ROUTE_STEPS = (9, 19, 29, 39, 51)  # horizon steps at which plans are held to th
 ROUTE_SLACK = 0.4  # metres off a route's point that cost nothing (room to step aside)
 FORMATION = 2.0  # metres: group members whose goals lie this close to theirs' mean walk in formation
 TURN_AROUND = math.radians(100)  # an agent whose route starts further round than this from its heading turns first
+# ... and further round than TURN_BLOCKED where an obstacle lies within BLOCKED_AHEAD straight ahead: the
+# model walks on into it (eval system's obstacle setting: bodies that start facing a box 0.8-1.6 m away,
+# their route leading round its corner 60-90 degrees off, walked every sample into it)
+TURN_BLOCKED = math.radians(45)
+BLOCKED_AHEAD = 1.5  # metres
 TURN_RATE = 3.0  # rad/s it turns at, standing
 STOP_DECELERATION = 2.0  # m/s^2 it stops at before turning
 # (pace, wait) an agent yields with, to let another pass: its plan after standing `wait` steps, or at `pace`
@@ -86,6 +91,7 @@ DEPTH_GAIN = 0.01  # metres of summed overlap depth a jam's easing step must rem
 DETOUR_BENDS = 4  # bends a plan may take to step round the plans in its way (`_detour`)
 DETOUR_WALKING = 0.5  # metres a plan must cover in the executed steps for `_detour` to bend it
 DETOUR_MARGIN = 0.05  # metres beyond touching that a detour passes the plans in its way and obstacles by
+OBSTACLE_BENDS = 4  # bends a chosen plan may take out of an obstacle's way (`off_obstacles`)
 HALT_OVERLAP = 0.1  # metres two discs may overlap by in a plan before both agents stop short (the score: 0.5 m)
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
@@ -372,7 +378,8 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
     """Per agent: its first unreached waypoint (a final one is its stand spot), whether it is within reach
     of the horizon, and the route's points at ROUTE_STEPS (see the module docstring). An agent within
     HOLD_RADIUS of a timed waypoint well before its time waits there (`wait`), aiming meanwhile at the
-    waypoint after it; one whose route starts more than TURN_AROUND from its `headings` turns round first.
+    waypoint after it; one whose route starts more than TURN_AROUND from its `headings` (TURN_BLOCKED where
+    it faces an obstacle) turns round first.
     `clear(points (..., 2)) -> (...)` bool: where a body may stand (group formations keep to it)."""
     n, span = len(scene.agents), horizon * dt
     t = Targets(target=np.full(n, -1), goal=start.copy(), reach=np.zeros(n, bool), step=np.full(n, -1),
@@ -424,7 +431,8 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
         if headings is not None and len(line) > 1 and t.wait[i] < 0:
             way = math.atan2(*(line[1] - line[0])[::-1])
             t.turn[i] = math.remainder(way - headings[i], 2 * math.pi)
-            t.turn[i] *= abs(t.turn[i]) > TURN_AROUND
+            blocked = clear is not None and _blocked_ahead(start[i], headings[i], clear)
+            t.turn[i] *= abs(t.turn[i]) > (TURN_BLOCKED if blocked else TURN_AROUND)
         if t.step[i] >= 0:
             ahead = np.where(steps <= t.step[i] + 1, arcs[0] * steps / (t.step[i] + 1),
                              arcs[0] + (steps - t.step[i] - 1) * dt * a.speed)
@@ -688,6 +696,10 @@ class TracePlanner:
         pos, head = result.best()
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
+        if guided and scene.guidance.obstacle_avoidance and (scene.obstacles or scene.walkable) and self.locked is None:
+            for i in rows:
+                if off_obstacles(pos[i], head[i], start[i], radii[i], memory.walkable, dt):
+                    speeds[i] = path_speeds(start[i], pos[i], dt)
         if use_stops:  # standing still from the step the stop holds an agent
             speeds = np.where(stops.held[rows, result.chosen][:, None] <= np.arange(horizon), 0.0, speeds)
         extras = {"trace_chosen_sample": result.chosen, **{f"trace_loss_{k}": v for k, v in result.losses.items()}}
@@ -870,6 +882,37 @@ def _detour(positions: np.ndarray, speeds: Optional[np.ndarray], headings: np.nd
     return True
 
 
+def off_obstacles(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: float, walkable: "G.WalkableMap",
+                  dt: float) -> bool:
+    """In place, a chosen plan (T, 2) / (T,) that comes closer than its disc `radius` to an obstacle bent out
+    of it: at the closest step, along the way to more room, to the disc plus DETOUR_MARGIN (`bend`, within
+    its sideways-speed limit), up to OBSTACLE_BENDS times; kept where that leaves it further from the
+    obstacles than it was, and reported. Obstacle guidance is soft: in eval system's obstacle setting the
+    bodies that touched a box had followed plans that passed its side 0.1-0.25 m off, inside their 0.3 m
+    bodies (0.55 m planned)."""
+    work, work_head = pos.copy(), head.copy()
+    closest = lambda: float(walkable.clearance(work).min())  # noqa: E731
+    before = closest()
+    if before >= radius - CLEAR_TOLERANCE:
+        return False
+    for _ in range(OBSTACLE_BENDS):
+        room = walkable.clearance(work)
+        m = int(np.argmin(room))
+        if room[m] >= radius - CLEAR_TOLERANCE:
+            break
+        way = walkable.outward(work[m][None])[0]
+        if not way.any():
+            break
+        inside = float(walkable.depth(torch.from_numpy(work[m][None])).item())
+        target = work[m] + way * (radius + DETOUR_MARGIN - room[m] + inside)
+        if not bend(work, work_head, start, float(work_head[0]), target, m, dt):
+            break
+    if closest() <= before:
+        return False
+    pos[:], head[:] = work, work_head
+    return True
+
+
 def _yield(positions: np.ndarray, speeds: Optional[np.ndarray], chosen: np.ndarray, start: np.ndarray, k: int,
            need: np.ndarray, steps: int) -> bool:
     """Agent k's chosen plan walked after a wait or slower (YIELDS, in place) where that keeps its first
@@ -987,6 +1030,12 @@ def _unless_blocked(edit: Callable, pos: np.ndarray, head: np.ndarray, clear: Ca
         pos[:], head[:] = before, before_head
         return undone
     return out
+
+
+def _blocked_ahead(start: np.ndarray, heading: float, clear: Callable[[np.ndarray], np.ndarray]) -> bool:
+    """Whether walking straight on from `start` along `heading` leaves the clear area within BLOCKED_AHEAD."""
+    ahead = start + np.linspace(0.1, BLOCKED_AHEAD, 15)[:, None] * np.array([math.cos(heading), math.sin(heading)])
+    return not bool(np.all(clear(ahead)))
 
 
 def turn_round(pos: np.ndarray, head: np.ndarray, start: np.ndarray, heading: float, speed: float, angle: float,

@@ -1,0 +1,49 @@
+"""A chosen plan that passes too close to an obstacle is bent out of its way (`planner.off_obstacles`), and
+the obstacle loss gives a way out of a box to plans deep inside it (`WalkableMap.outward`)."""
+import numpy as np
+
+from trace_pace_addon import maps
+from trace_pace_addon.trace import guidance as G
+from trace_pace_addon.trace import planner as P
+
+BOX = np.array([[-1.2, 0.4], [-0.2, 0.4], [-0.2, 3.0], [-1.2, 3.0]])  # north of the line y = 0, its side 0.4 m off
+
+
+def walkable(box=BOX):
+    return G.WalkableMap(maps.WorldRaster.from_polygons([box], None, (-10, -10, 10, 10)))
+
+
+def east(offset=0.0):
+    t = np.arange(1, 41) * 0.1
+    return np.stack([-2.0 + t, np.full_like(t, offset)], -1), np.zeros(40)  # 1 m/s along y = offset
+
+
+def test_a_plan_passing_inside_its_disc_of_a_box_is_bent_out_and_back_onto_its_line():
+    world = walkable()
+    pos, head = east(0.2)  # 0.2 m from the box's side: inside a 0.55 m disc
+    assert world.clearance(pos).min() < 0.3
+    assert P.off_obstacles(pos, head, np.array([-2.0, 0.2]), 0.55, world, 0.1)
+    assert world.clearance(pos).min() >= 0.55 - P.CLEAR_TOLERANCE
+    assert pos[-1, 0] > 1.9 and abs(pos[-1, 1] - 0.2) < 0.1  # walked on past it, back near its line
+    assert (pos[:, 1] <= 0.2 + 1e-9).all()  # bent away from the box (south), never towards it
+    speeds = P.path_speeds(np.array([-2.0, 0.2]), pos, 0.1)
+    assert speeds.max() < 1.6  # a step aside, not a jump
+
+
+def test_a_clear_plan_and_one_through_a_box_too_deep_to_bend_are_left_as_they_are():
+    world = walkable()
+    clear, head = east(-1.0)
+    assert not P.off_obstacles(clear, head, np.array([-2.0, -1.0]), 0.55, world, 0.1)
+    np.testing.assert_array_equal(clear, east(-1.0)[0])
+    big = walkable(np.array([[-1.0, -3.0], [3.0, -3.0], [3.0, 3.0], [-1.0, 3.0]]))  # the line runs 3 m inside it
+    through, head = east(0.0)
+    assert not P.off_obstacles(through, head, np.array([-2.0, 0.0]), 0.55, big, 0.1)
+    np.testing.assert_array_equal(through, east(0.0)[0])
+
+
+def test_outward_points_to_more_room_outside_and_inside_a_box():
+    world = walkable()
+    way = world.outward(np.array([[-0.7, 0.0], [-0.7, 0.8], [-0.7, 2.7]]))  # below, just inside the south side, near the north
+    np.testing.assert_allclose(way[0], [0.0, -1.0], atol=0.1)  # to a pixel's precision
+    np.testing.assert_allclose(way[1], [0.0, -1.0], atol=0.1)  # to a pixel's precision
+    np.testing.assert_allclose(way[2], [0.0, 1.0], atol=0.1)  # to a pixel's precision
