@@ -47,3 +47,37 @@ def test_outward_points_to_more_room_outside_and_inside_a_box():
     np.testing.assert_allclose(way[0], [0.0, -1.0], atol=0.1)  # to a pixel's precision
     np.testing.assert_allclose(way[1], [0.0, -1.0], atol=0.1)  # to a pixel's precision
     np.testing.assert_allclose(way[2], [0.0, 1.0], atol=0.1)  # to a pixel's precision
+
+
+def test_a_plan_through_a_thin_wall_is_not_bent_but_stops_before_it():
+    wall = walkable(np.array([[0.0, -3.0], [0.2, -3.0], [0.2, 3.0], [0.0, 3.0]]))  # a 0.2 m wall across x = 0.1
+    pos, head = east(0.0)  # walks through it at step 20
+    before = pos.copy()
+    assert not P.off_obstacles(pos, head, np.array([-2.0, 0.0]), 0.3, wall, 0.1)
+    np.testing.assert_array_equal(pos, before)
+    assert not P.stop_short(pos, head, np.array([-2.0, 0.0]), 0.3, wall, 0.1, steps=15)  # beyond the steps asked
+    assert P.stop_short(pos, head, np.array([-2.0, 0.0]), 0.3, wall, 0.1, steps=40)
+    assert wall.signed_clearance(pos).min() >= 0.3 - P.CLEAR_TOLERANCE  # never into the wall
+    assert np.abs(np.diff(pos[-10:], axis=0)).max() < 1e-9  # standing at the end
+    assert pos[-1, 0] > -0.3  # it walked up to the wall first
+    speeds = P.path_speeds(np.array([-2.0, 0.0]), pos, 0.1)
+    assert np.abs(np.diff(speeds)).max() / 0.1 < 4.0  # comes to rest, no sudden stop
+
+
+def test_an_agent_facing_a_box_turns_first_where_its_route_leads_round_it():
+    from trace_pace_addon.scene import CrowdScene
+
+    def turn(box_x: float) -> float:
+        s = CrowdScene.from_dict({"version": 1, "duration": 10.0, "fps": 30, "agents": [
+            {"id": "a", "position": [0.0, 0.0], "heading": 0.0, "speed": 1.4, "waypoints": [{"position": [box_x + 4.0, 0.0]}]}],
+            "obstacles": [{"polygon": [[box_x, -2.0], [box_x + 2.0, -2.0], [box_x + 2.0, 1.0], [box_x, 1.0]], "height": 2.0}]})
+        world = G.WalkableMap(maps.WorldRaster.from_scene(s))
+        spots = P.stand_spots(s, world)[0]
+        t = P.targets(s, P.Routes(s), spots, s.positions(), 0.0, [0], 52, 0.1, s.headings(),
+                      lambda p: world.clearance(p) >= 0.3)
+        return float(t.turn[0])
+
+    # a box 1 m ahead, the route round its north corner (well over 45 degrees off): stop and turn first
+    assert np.degrees(turn(1.0)) > 45
+    # the same box 5 m ahead: the route leaves the heading by less, and nothing blocks the first 1.5 m
+    assert turn(5.0) == 0.0

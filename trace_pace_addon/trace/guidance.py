@@ -206,13 +206,19 @@ class WalkableMap:
         self.clearance_px = distance_transform_edt(walkable) if not walkable.all() else None
         self.depth_px = torch.from_numpy(distance_transform_edt(~walkable) / raster.ppm) if not walkable.all() else None
 
+    def signed_clearance(self, points: np.ndarray) -> np.ndarray:
+        """(...) `clearance` outside obstacles, minus the depth inside them (inf where there are none)."""
+        p = np.asarray(points, np.float64)
+        if self.clearance_px is None:
+            return np.full(p.shape[:-1], np.inf)
+        return np.minimum(self.clearance(p), 1e3) - self.depth(torch.from_numpy(p)).numpy()
+
     def outward(self, points: np.ndarray) -> np.ndarray:
         """(..., 2) unit vectors at each point (..., 2) towards more room: up the clearance outside obstacles,
         down the depth inside them (central differences a pixel apart; zero where the field is flat)."""
         if self.clearance_px is None:
             return np.zeros_like(points, dtype=np.float64)
-        h = 1.0 / self.raster.ppm
-        signed = lambda p: np.minimum(self.clearance(p), 1e3) - self.depth(torch.from_numpy(p)).numpy()  # noqa: E731
+        h, signed = 1.0 / self.raster.ppm, self.signed_clearance
         p = np.asarray(points, np.float64)
         grad = np.stack([signed(p + (h, 0.0)) - signed(p - (h, 0.0)), signed(p + (0.0, h)) - signed(p - (0.0, h))], -1)
         norm = np.linalg.norm(grad, axis=-1, keepdims=True)

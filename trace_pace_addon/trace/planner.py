@@ -92,6 +92,8 @@ DETOUR_BENDS = 4  # bends a plan may take to step round the plans in its way (`_
 DETOUR_WALKING = 0.5  # metres a plan must cover in the executed steps for `_detour` to bend it
 DETOUR_MARGIN = 0.05  # metres beyond touching that a detour passes the plans in its way and obstacles by
 OBSTACLE_BENDS = 4  # bends a chosen plan may take out of an obstacle's way (`off_obstacles`)
+OBSTACLE_SIDEWAYS = 0.5  # `off_obstacles` bends a plan only where more room lies this much to its side
+STOP_SHORT_STEPS = 5  # steps over which a plan into a wall comes to rest before it (`stop_short`)
 HALT_OVERLAP = 0.1  # metres two discs may overlap by in a plan before both agents stop short (the score: 0.5 m)
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
@@ -697,8 +699,10 @@ class TracePlanner:
         rows = np.arange(len(pos))
         speeds = result.speeds[rows, result.chosen]
         if guided and scene.guidance.obstacle_avoidance and (scene.obstacles or scene.walkable) and self.locked is None:
+            executed = executed_steps(scene.duration, state.time, dt, horizon)
             for i in rows:
-                if off_obstacles(pos[i], head[i], start[i], radii[i], memory.walkable, dt):
+                if off_obstacles(pos[i], head[i], start[i], radii[i], memory.walkable, dt) \
+                        or stop_short(pos[i], head[i], start[i], radii[i], memory.walkable, dt, executed):
                     speeds[i] = path_speeds(start[i], pos[i], dt)
         if use_stops:  # standing still from the step the stop holds an agent
             speeds = np.where(stops.held[rows, result.chosen][:, None] <= np.arange(horizon), 0.0, speeds)
@@ -885,14 +889,18 @@ def _detour(positions: np.ndarray, speeds: Optional[np.ndarray], headings: np.nd
 def off_obstacles(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: float, walkable: "G.WalkableMap",
                   dt: float) -> bool:
     """In place, a chosen plan (T, 2) / (T,) that comes closer than its disc `radius` to an obstacle bent out
-    of it: at the closest step, along the way to more room, to the disc plus DETOUR_MARGIN (`bend`, within
+    of it: at the closest step, sideways towards more room, to the disc plus DETOUR_MARGIN (`bend`, within
     its sideways-speed limit), up to OBSTACLE_BENDS times; kept where that leaves it further from the
-    obstacles than it was, and reported. Obstacle guidance is soft: in eval system's obstacle setting the
-    bodies that touched a box had followed plans that passed its side 0.1-0.25 m off, inside their 0.3 m
-    bodies (0.55 m planned)."""
+    obstacles at its closest than it was, and reported. Obstacle guidance is soft: in eval system's obstacle
+    setting the bodies that touched a box had followed plans that passed its side 0.1-0.25 m off, inside
+    their 0.3 m bodies (0.55 m planned). An obstacle across the path (more room only behind or ahead) is
+    not bent round: a push along the path would walk it backwards (`stop_short` stops it instead).
+
+    Tried and not kept (eval system obstacles, trace_all, 10 scenes): the same with the depth inside an
+    obstacle in the clearance, 12 bends, and kept wherever the summed shortfall fell: 12 failed of 300
+    against 5-6."""
     work, work_head = pos.copy(), head.copy()
-    closest = lambda: float(walkable.clearance(work).min())  # noqa: E731
-    before = closest()
+    before = float(walkable.clearance(work).min())
     if before >= radius - CLEAR_TOLERANCE:
         return False
     for _ in range(OBSTACLE_BENDS):
@@ -900,16 +908,37 @@ def off_obstacles(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: 
         m = int(np.argmin(room))
         if room[m] >= radius - CLEAR_TOLERANCE:
             break
+        along = work[min(m + 1, len(work) - 1)] - (work[m - 1] if m else start)
+        along = along / max(float(np.linalg.norm(along)), 1e-9)
         way = walkable.outward(work[m][None])[0]
-        if not way.any():
+        side = way - (way @ along) * along
+        if np.linalg.norm(side) < OBSTACLE_SIDEWAYS:
             break
         inside = float(walkable.depth(torch.from_numpy(work[m][None])).item())
-        target = work[m] + way * (radius + DETOUR_MARGIN - room[m] + inside)
+        target = work[m] + side / np.linalg.norm(side) * (radius + DETOUR_MARGIN - room[m] + inside)
         if not bend(work, work_head, start, float(work_head[0]), target, m, dt):
             break
-    if closest() <= before:
+    if float(walkable.clearance(work).min()) <= before:
         return False
     pos[:], head[:] = work, work_head
+    return True
+
+
+def stop_short(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: float, walkable: "G.WalkableMap",
+               dt: float, steps: int) -> bool:
+    """In place, a chosen plan (T, 2) / (T,) whose centre goes into an obstacle within its first `steps` (a
+    plan through a thin wall, which `off_obstacles` cannot bend) stops at its last step clear by its disc
+    before that, settling there over STOP_SHORT_STEPS steps (`settle`), and stands; the next plans try again.
+    False where it does not go in, or has no such step."""
+    room = walkable.signed_clearance(pos[:steps])
+    inside = np.flatnonzero(room < 0)
+    if not len(inside):
+        return False
+    clear = np.flatnonzero(room[:inside[0]] >= radius - CLEAR_TOLERANCE)
+    if not len(clear):
+        return False
+    j = int(clear[-1])
+    settle(pos, head, start, float(head[0]), pos[j].copy(), j - STOP_SHORT_STEPS if j >= STOP_SHORT_STEPS else -1, dt)
     return True
 
 
