@@ -303,6 +303,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=1500, help="control steps per env (30 Hz), in every world")
     p.add_argument("--envs", type=int, default=64, help="bodies per world")
     p.add_argument("--terrain-tiles", type=int, default=6)
+    p.add_argument("--terrain-worlds", type=int, default=3,
+                   help="procedural terrain worlds (bodies alone), each with its own terrain and bodies")
     p.add_argument("--crowd", type=int, default=8, help="bodies per crowd in the crowd worlds (0: no crowd worlds)")
     p.add_argument("--crowd-clearances", default="0.3,0.4,0.5",
                    help="one crowd world per ORCA disc radius (m) of its plans: the smaller, the more bodies touch")
@@ -320,7 +322,7 @@ def main(argv=None) -> int:
         p.error(f"--envs ({args.envs}) must be a multiple of --crowd ({args.crowd})")
     torch.set_num_threads(1)
     start = time.time()
-    worlds = ([dict(terrain_tiles=args.terrain_tiles)]
+    worlds = ([dict(terrain_tiles=args.terrain_tiles)] * args.terrain_worlds
               + [dict(terrain_tiles=0, crowd=args.crowd, crowd_clearance=c) for c in clearances]
               + [dict(terrain_tiles=0, crowd=args.crowd, crowd_clearance=c, obstacles=args.obstacles)
                  for c in obstacle_clearances])
