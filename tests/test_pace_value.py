@@ -166,3 +166,11 @@ def test_a_value_that_reads_obstacles_is_differentiable_in_the_plan_and_sees_the
     assert not torch.allclose(open_ground(_plans()), v.detach())
     far = ValueGuidance(path, obstacles=[box + (0.0, -60.0)])  # too far to be read
     torch.testing.assert_close(open_ground(_plans()), far(_plans()))
+
+
+def test_a_value_fitted_without_obstacle_worlds_reads_no_obstacle_columns():
+    rng = np.random.default_rng(0)
+    feats = rng.normal(size=(200, value.FEATURES + value.OTHER_FEATURES)).astype(np.float32)
+    v, held = value.fit(feats, rng.uniform(0, 1, 200), epochs=1, obstacles=False)
+    assert not v.obstacles and v.net[0].in_features == value.FEATURES + value.OTHER_FEATURES
+    assert np.isfinite(held)

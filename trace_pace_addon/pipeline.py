@@ -149,9 +149,10 @@ def with_value_guidance(scene: CrowdScene, planner: str, motion: str, planner_op
     value (pace/value.py); a `value_fn` given as such is kept. PipelineError where it is asked for anywhere
     but TRACE's closed loop with physics.
 
-    None (the default) turns it on there for a scene with terrain: the value knows the ground under the
-    plan, not obstacles or other agents. Over 10 scenes per setting (docs/results/system.md, session 12)
-    it failed 20 / 26 / 13 bodies of 300 (terrain / obstacles / crowd) against 28 / 24 / 6 without."""
+    None (the default) turns it on there for a scene with terrain: over 10 scenes per setting the bundled
+    value (it reads the ground and the other agents) failed 17 bodies of 300 on terrain against 28 without
+    it, and 14 against 6 in the flat crowd; a value that also reads obstacles does best in the crowd (2)
+    but gives back the terrain gain (23); docs/results/system.md, sessions 13 and 15."""
     options = dict(planner_options or {})
     wanted = options.pop("value_guidance", None)
     if "value_fn" in options:  # a value function given as such (the evaluations' own)

@@ -276,9 +276,10 @@ def discounted(rewards: np.ndarray, ends: np.ndarray) -> tuple[np.ndarray, np.nd
     return (1 - GAMMA) * ret, valid
 
 
-def fit(feats, targets, epochs: int = 30, seed: int = 0) -> tuple[TaskValue, float]:
+def fit(feats, targets, epochs: int = 30, seed: int = 0, obstacles: bool = True) -> tuple[TaskValue, float]:
+    """A value fitted to `feats` (`_env_features`; without `obstacles`, its columns before the obstacle ones)."""
     torch.manual_seed(seed)
-    value = TaskValue(others=True, obstacles=True)  # what _env_features gives
+    value = TaskValue(others=True, obstacles=obstacles)
     x, y = torch.from_numpy(feats), torch.from_numpy(targets.astype(np.float32))
     order = torch.randperm(len(x))
     split = int(0.9 * len(x))
@@ -339,7 +340,8 @@ def main(argv=None) -> int:
     if len(x) < MIN_SAMPLES:
         raise SystemExit(f"train pace-value: only {len(x)} returns with enough future seen; use --steps above "
                          f"{int(2 / (1 - GAMMA))} (a return needs that many steps after it)")
-    value, held_mse = fit(x, y)
+    reads_obstacles = bool(obstacle_clearances)  # without obstacle worlds, a value as before them
+    value, held_mse = fit(x if reads_obstacles else x[:, :FEATURES + OTHER_FEATURES], y, obstacles=reads_obstacles)
     baseline = float(np.mean((y - y.mean()) ** 2))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
