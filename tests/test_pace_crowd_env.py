@@ -97,3 +97,10 @@ def test_obstacle_worlds_put_boxes_in_every_crowds_square_that_plans_go_round_an
     assert info["hit_obstacle"][0] and term[0] and not info["hit_obstacle"][2:].any()
     with pytest.raises(ValueError, match="obstacles: 2 needs crowd worlds"):
         EnvConfig(num_envs=4, obstacles=2).check()
+
+
+def test_crowd_paths_find_goals_off_the_obstacles_where_the_far_side_is_blocked():
+    box = [[-8.0, -8.0], [-0.5, -8.0], [-0.5, 8.0], [-8.0, 8.0]]  # the whole west of the square
+    for seed in range(3):  # every goal across lies in the box: each agent gets a free spot instead
+        pos, _ = crowd_paths(np.random.default_rng(seed), 4, seconds=2.0, clearance=0.3, obstacles=[box])
+        assert pos.shape == (4, 21, 2) and (pos[..., 0] > -0.5).all()

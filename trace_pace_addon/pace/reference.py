@@ -92,6 +92,10 @@ def crowd_paths(rng: np.random.Generator, count: int, seconds: float = 10.0, cen
             goal = -p * rng.uniform(1.0, 1.6) + rng.uniform(-1.5, 1.5, 2)
             if free(goal):
                 break
+        else:  # nothing free across it (a box there): any free spot of the square
+            goal = rng.uniform(-half, half, 2)
+            while not free(goal):
+                goal = rng.uniform(-half, half, 2)
         agents.append({"id": f"a{i}", "position": (c + p).tolist(), "heading": float(rng.uniform(-np.pi, np.pi)),
                        "speed": float(rng.uniform(0.8, max_speed)), "waypoints": [{"position": (c + goal).tolist()}],
                        "body": {"radius": clearance}})
