@@ -24,8 +24,11 @@ chosen, so the choice, and the other agents' avoidance in it, sees where agents 
 comes within HOLD_RADIUS of its stand spot settles onto it and stands (`settle`: a cubic to rest, no
 overshoot), one passing within PASS_RADIUS turns in to it; one passing an intermediate waypoint (or a
 timed one at its step) within SNAP_RADIUS is bent through it (`bend`), so that routes progress; an agent
-early at a timed waypoint waits on it until its time; one facing away from its route stops and turns
-round first (`turn_round`). An edit that would take a path into an obstacle is undone.
+early at a timed waypoint waits on it until its time; one facing away from its route (or facing an
+obstacle with its route well to one side) stops and turns round first (`turn_round`). An edit that would
+take a path into an obstacle is undone. With obstacle avoidance, the chosen plan that still comes inside
+its disc of an obstacle is bent out sideways (`off_obstacles`), or, where it goes through a thin wall,
+stopped before it (`stop_short`).
 
 Sample choice: with agent avoidance or groups on, the planner's default is the joint choice
 (`joint_selection`; the reference's one index per scene is `selection="scene"`). On the demo scene and
