@@ -245,6 +245,19 @@ class Heightfield:
             return cls(f["origin"], float(f["cell"]), f["heights"])
 
 
+def bilinear(grid, gx, gy):
+    """A (rows, cols) torch grid sampled bilinearly at fractional column / row indices gx, gy (tensors of
+    one shape, clamped to the grid), differentiable in them: the terrain lookup of the task value and the
+    obstacle depth of TRACE's guidance share it."""
+    rows, cols = grid.shape
+    gx, gy = gx.clamp(0, cols - 1), gy.clamp(0, rows - 1)
+    c0 = gx.detach().floor().long().clamp(max=max(cols - 2, 0))
+    r0 = gy.detach().floor().long().clamp(max=max(rows - 2, 0))
+    c1, r1 = (c0 + 1).clamp(max=cols - 1), (r0 + 1).clamp(max=rows - 1)
+    fx, fy = gx - c0, gy - r0
+    return (grid[r0, c0] * (1 - fx) + grid[r0, c1] * fx) * (1 - fy) + (grid[r1, c0] * (1 - fx) + grid[r1, c1] * fx) * fy
+
+
 def _highest_hits(triangles: np.ndarray, origin: np.ndarray, cell: float, rows: int, cols: int) -> np.ndarray:
     """Per grid vertex, the highest Z where a vertical line through it meets a triangle (NaN = none).
 

@@ -26,10 +26,11 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+import shapely
 import torch
 from torch import nn
 
-from ..terrain import Heightfield
+from ..terrain import Heightfield, bilinear
 from .env import EnvConfig, Tracker, TrackingEnv, heading_of_root
 from .policy import mlp
 
@@ -90,21 +91,15 @@ def nearest_other(points: torch.Tensor, others: torch.Tensor, present: torch.Ten
 
 
 class ObstacleEdges:
-    """Obstacle footprints as edges, for `nearest_obstacle`: (M, 2) edge starts and ends, and (M,) which
-    footprint each edge belongs to (for the inside test)."""
+    """Obstacle footprints as edges, for `nearest_obstacle`: (M, 2) edge starts and ends, and the footprints
+    as one shapely geometry (for the inside test)."""
 
     def __init__(self, polygons=()):
-        starts, ends, owner = [], [], []
-        for k, poly in enumerate(polygons):
-            p = np.asarray(poly, float).reshape(-1, 2)
-            starts.append(p)
-            ends.append(np.roll(p, -1, axis=0))
-            owner.append(np.full(len(p), k))
-        self.count = len(starts)
-        cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros(shape)  # noqa: E731
-        self.a = torch.as_tensor(cat(starts, (0, 2)))
-        self.b = torch.as_tensor(cat(ends, (0, 2)))
-        self.owner = torch.as_tensor(cat(owner, (0,)), dtype=torch.long)
+        rings = [np.asarray(poly, float).reshape(-1, 2) for poly in polygons]
+        self.count = len(rings)
+        self.a = torch.as_tensor(np.concatenate(rings) if rings else np.zeros((0, 2)))
+        self.b = torch.as_tensor(np.concatenate([np.roll(r, -1, axis=0) for r in rings]) if rings else np.zeros((0, 2)))
+        self.area = shapely.union_all([shapely.Polygon(r) for r in rings])
 
 
 def nearest_obstacle(points: torch.Tensor, edges: ObstacleEdges, cos, sin) -> torch.Tensor:
@@ -122,27 +117,15 @@ def nearest_obstacle(points: torch.Tensor, edges: ObstacleEdges, cos, sin) -> to
     dist = torch.sqrt((off ** 2).sum(-1) + 1e-12)
     d, k = dist.min(dim=-1)  # (..., 10)
     off = torch.gather(off, -2, k[..., None, None].expand(*k.shape, 1, 2)).squeeze(-2)
-    with torch.no_grad():  # even-odd rule per footprint: a ray towards +x crosses its edges an odd number of times
-        p = points.detach()[..., None, :]
-        spans = (a[:, 1] > p[..., 1]) != (b[:, 1] > p[..., 1])
-        x_cross = a[:, 0] + (p[..., 1] - a[:, 1]) * ab[:, 0] / torch.where(ab[:, 1] == 0, 1e-12, ab[:, 1])
-        crossings = (spans & (p[..., 0] < x_cross)).to(points.dtype)
-        per_footprint = crossings @ torch.nn.functional.one_hot(edges.owner, edges.count).to(points.dtype)
-        inside = (per_footprint.remainder(2) > 0.5).any(-1)
+    xy = points.detach().numpy()
+    inside = torch.from_numpy(shapely.contains_xy(edges.area, xy[..., 0], xy[..., 1]))
     return _closeness_and_direction(off, torch.where(inside, torch.zeros_like(d), d), cos, sin)
 
 
 def _torch_heights(hf: Heightfield, xy: torch.Tensor) -> torch.Tensor:
     """Bilinear terrain heights at (..., 2) world points, differentiable in xy (clamped at the edges)."""
-    h = torch.as_tensor(hf.heights, dtype=xy.dtype)
-    rows, cols = h.shape
-    gx = ((xy[..., 0] - hf.origin[0]) / hf.cell).clamp(0, cols - 1)
-    gy = ((xy[..., 1] - hf.origin[1]) / hf.cell).clamp(0, rows - 1)
-    c0 = gx.detach().floor().long().clamp(max=max(cols - 2, 0))
-    r0 = gy.detach().floor().long().clamp(max=max(rows - 2, 0))
-    c1, r1 = (c0 + 1).clamp(max=cols - 1), (r0 + 1).clamp(max=rows - 1)
-    fx, fy = gx - c0, gy - r0
-    return (h[r0, c0] * (1 - fx) + h[r0, c1] * fx) * (1 - fy) + (h[r1, c0] * (1 - fx) + h[r1, c1] * fx) * fy
+    return bilinear(torch.as_tensor(hf.heights, dtype=xy.dtype), (xy[..., 0] - hf.origin[0]) / hf.cell,
+                    (xy[..., 1] - hf.origin[1]) / hf.cell)
 
 
 def load_value(path) -> TaskValue:

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..terrain import bilinear
 from .weights import DEFAULT_WEIGHTS, REFERENCE_STEPS, weights_for_steps  # noqa: F401 (the guidance API)
 
 GROUP_DISTANCE = 1.5  # metres between group members
@@ -229,16 +230,9 @@ class WalkableMap:
         between pixel centres, so differentiable in the points (the gradient points deeper in)."""
         if self.depth_px is None:
             return points.new_zeros(points.shape[:-1])
-        h = self.depth_px.to(points.dtype)
-        rows, cols = h.shape
         ppm, (ox, oy) = self.raster.ppm, self.raster.origin
-        gx = ((points[..., 0] - ox) * ppm - 0.5).clamp(0, cols - 1)
-        gy = ((points[..., 1] - oy) * ppm - 0.5).clamp(0, rows - 1)
-        c0 = gx.detach().floor().long().clamp(max=max(cols - 2, 0))
-        r0 = gy.detach().floor().long().clamp(max=max(rows - 2, 0))
-        c1, r1 = (c0 + 1).clamp(max=cols - 1), (r0 + 1).clamp(max=rows - 1)
-        fx, fy = gx - c0, gy - r0
-        return (h[r0, c0] * (1 - fx) + h[r0, c1] * fx) * (1 - fy) + (h[r1, c0] * (1 - fx) + h[r1, c1] * fx) * fy
+        gx, gy = (points[..., 0] - ox) * ppm - 0.5, (points[..., 1] - oy) * ppm - 0.5  # pixel centres at + 0.5
+        return bilinear(self.depth_px.to(points.dtype), gx, gy)
 
     def is_walkable(self, points: np.ndarray) -> np.ndarray:
         return self.raster.is_walkable(points)

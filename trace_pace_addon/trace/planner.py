@@ -917,8 +917,8 @@ def off_obstacles(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: 
         side = way - (way @ along) * along
         if np.linalg.norm(side) < OBSTACLE_SIDEWAYS:
             break
-        inside = float(walkable.depth(torch.from_numpy(work[m][None])).item())
-        target = work[m] + side / np.linalg.norm(side) * (radius + DETOUR_MARGIN - room[m] + inside)
+        gap = radius + DETOUR_MARGIN - float(walkable.signed_clearance(work[m]))  # inside: plus the depth
+        target = work[m] + side / np.linalg.norm(side) * gap
         if not bend(work, work_head, start, float(work_head[0]), target, m, dt):
             break
     if float(walkable.clearance(work).min()) <= before:
