@@ -100,6 +100,38 @@ def test_an_agent_facing_away_stops_turns_round_and_walks_its_route():
     assert np.linalg.norm(np.diff(path, axis=0), axis=1).max() / 0.1 < 1.3  # no jump
 
 
+def test_a_plan_cutting_a_corner_by_1_8_m_is_bent_through_its_waypoint():
+    s = scene([{"id": "a", "position": [0, 0], "waypoints": [{"position": [3, 1.8]}, {"position": [3, 10]}]}])
+    path = np.stack([0.12 * np.arange(1, 53), np.zeros(52)], -1)  # walks on 1.8 m short of the corner
+    P.edit_path(aims(s, 0.0, [0]), 0, np.zeros(2), 0.0, 1.2, path, np.zeros(52), 0.1, ANY)
+    assert np.linalg.norm(path - [3, 1.8], axis=1).min() < 1e-6
+    far = np.stack([0.12 * np.arange(1, 53), np.full(52, -0.3)], -1)  # 2.1 m off: left to the next plans
+    before = far.copy()
+    P.edit_path(aims(s, 0.0, [0]), 0, np.zeros(2), 0.0, 1.2, far, np.zeros(52), 0.1, ANY)
+    np.testing.assert_array_equal(far, before)
+
+
+def test_an_agent_well_off_its_route_turns_first_and_one_facing_a_wall_turns_sooner():
+    def turn(heading_deg: float, obstacles=()) -> float:
+        """The turn (degrees) of an agent at the origin heading `heading_deg`, its goal 8 m east."""
+        s = scene([{"id": "a", "position": [0, 0], "heading": 0.0, "waypoints": [{"position": [8.0, 0.0]}]}],
+                  obstacles=list(obstacles))
+        world = P.G.WalkableMap(maps.WorldRaster.from_scene(s))
+        spots = P.stand_spots(s, world)[0]
+        t = P.targets(s, P.Routes(s), spots, s.positions(), 0.0, [0], 52, 0.1, np.radians([heading_deg]),
+                      lambda p: world.clearance(p) >= 0.3)
+        return math.degrees(t.turn[0])
+
+    # pushed 70 degrees off its goal in a crowd, the model's samples walk on: it turns first (not at 50)
+    assert turn(70.0) == pytest.approx(-70.0, abs=0.5)
+    assert turn(50.0) == 0.0
+    # 30 degrees off, facing a wall 0.9 m ahead that its route runs along: it turns first; in the open not
+    wall = {"polygon": [[-8.0, 0.75], [12.0, 0.75], [12.0, 1.25], [-8.0, 1.25]]}
+    assert turn(30.0, [wall]) == pytest.approx(-30.0, abs=0.5)
+    assert turn(30.0) == 0.0
+    assert turn(20.0, [wall]) == 0.0
+
+
 def test_a_goal_behind_an_obstacle_is_routed_round_it():
     s = scene([{"id": "a", "position": [-5, 0], "waypoints": [{"position": [5, 0]}]}],
               obstacles=[{"polygon": [[-1, -2], [1, -2], [1, 2], [-1, 2]]}])

@@ -67,7 +67,9 @@ PASS_RADIUS = 3.0  # metres: a plan passing its stand spot this close and walkin
 PASS_AWAY = 0.5  # metres it must draw away after the closest approach to count as passing
 SETTLE_SPEED = 0.4  # m/s: a slower (or standing) agent settles onto its final waypoint as if at this speed
 MOVING = 0.02  # metres per frame: slower frames keep the previous heading
-SNAP_RADIUS = 1.5  # metres: a plan passing an intermediate or timed waypoint this close is bent through it
+# metres: a plan passing an intermediate or timed waypoint this close is bent through it (1.5 m let plans
+# cut the corner at a route's turn by 1.6-1.8 m, and the agent walked back to it: bench/scenes/long_60s.json)
+SNAP_RADIUS = 2.0
 MAX_BEND = 1.0  # m/s: the most sideways speed a bend may add (a larger miss is left to the next plans)
 BEND_FADE = 15  # steps over which a bend fades back into the sampled path after the waypoint
 SPOT_MARGIN = 0.05  # metres between the discs of agents standing around one shared final waypoint
@@ -78,12 +80,17 @@ END_MARGIN = 1.0  # seconds before the scene's end by which a hurrying agent arr
 ROUTE_STEPS = (9, 19, 29, 39, 51)  # horizon steps at which plans are held to their route's points
 ROUTE_SLACK = 0.4  # metres off a route's point that cost nothing (room to step aside)
 FORMATION = 2.0  # metres: group members whose goals lie this close to theirs' mean walk in formation
-TURN_AROUND = math.radians(100)  # an agent whose route starts further round than this from its heading turns first
+# an agent whose route starts further round than this from its heading turns first: pushed aside in a
+# crowd, an agent 45-100 degrees off its route had all 20 samples walk on along its history, none turning
+# back to its goal, and it walked past it (bench/scenes/plaza_dense.json; 100 degrees before session 16)
+TURN_AROUND = math.radians(60)
 # ... and further round than TURN_BLOCKED where an obstacle lies within BLOCKED_AHEAD straight ahead: the
 # model walks on into it (eval system's obstacle setting: bodies that start facing a box 0.8-1.6 m away,
-# their route leading round its corner 60-90 degrees off, walked every sample into it)
-TURN_BLOCKED = math.radians(45)
+# their route leading round its corner 60-90 degrees off, walked every sample into it; in a corridor, an
+# agent 33 degrees off its route, facing the wall, walked backwards; 45 degrees before session 16)
+TURN_BLOCKED = math.radians(25)
 BLOCKED_AHEAD = 1.5  # metres
+TURN_BACK = math.radians(100)  # a route turning back further than this at a waypoint stops and turns there
 TURN_RATE = 3.0  # rad/s it turns at, standing
 STOP_DECELERATION = 2.0  # m/s^2 it stops at before turning
 # (pace, wait) an agent yields with, to let another pass: its plan after standing `wait` steps, or at `pace`
@@ -462,7 +469,7 @@ def targets(scene: CrowdScene, routes: Routes, spots: np.ndarray, start: np.ndar
 
 
 def _turn_back_delay(line: np.ndarray, arc: float, speed: float) -> float:
-    """Seconds an agent loses where its route `line` turns back by more than TURN_AROUND at its waypoint
+    """Seconds an agent loses where its route `line` turns back by more than TURN_BACK at its waypoint
     `arc` metres along it: stopping, turning standing at TURN_RATE, walking off again. Without it the
     route's later points ran back from the waypoint at once, so the choice took samples that turned back
     short of it (a single agent 1.5 m short of a corner it walked towards hovered there for 10 s)."""
@@ -472,7 +479,7 @@ def _turn_back_delay(line: np.ndarray, arc: float, speed: float) -> float:
     if norms < 1e-9:
         return 0.0
     angle = math.acos(float(np.clip(before @ after / norms, -1.0, 1.0)))
-    return angle / TURN_RATE + 2 * speed / STOP_DECELERATION if angle > TURN_AROUND else 0.0
+    return angle / TURN_RATE + 2 * speed / STOP_DECELERATION if angle > TURN_BACK else 0.0
 
 
 def _keep_right(scene: CrowdScene, t: Targets, start: np.ndarray) -> None:
