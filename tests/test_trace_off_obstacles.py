@@ -81,3 +81,32 @@ def test_an_agent_facing_a_box_turns_first_where_its_route_leads_round_it():
     assert np.degrees(turn(1.0)) > 45
     # the same box 5 m ahead: the route leaves the heading by less, and nothing blocks the first 1.5 m
     assert turn(5.0) == 0.0
+
+
+def test_a_plan_starting_against_a_wall_stands_rather_than_walking_into_it():
+    wall = walkable(np.array([[0.0, -3.0], [0.4, -3.0], [0.4, 3.0], [0.0, 3.0]]))
+    start = np.array([-0.2, 0.0])  # its disc already touching the wall, its centre 0.2 m out
+    t = np.arange(1, 41) * 0.1
+    pos, head = np.stack([start[0] + t, np.zeros_like(t)], -1), np.zeros(40)  # on east, into the wall at once
+    assert P.stop_short(pos, head, start, 0.3, wall, 0.1, steps=20)
+    np.testing.assert_allclose(pos, np.repeat(start[None], 40, 0))  # no clear step before it: it stands
+    # a centre within STOP_SHORT_DEPTH of the wall counts as going in (the raster is a pixel off at best)
+    skim, head = east(0.0)
+    skim[:, 0] = np.minimum(skim[:, 0], -P.STOP_SHORT_DEPTH / 2)  # walks up to 0.05 m short of it, then along
+    assert P.stop_short(skim, head, np.array([-2.0, 0.0]), 0.3, wall, 0.1, steps=40)
+    assert wall.signed_clearance(skim).min() >= 0.3 - P.CLEAR_TOLERANCE
+
+
+def test_a_plan_bent_off_a_box_still_stops_before_a_thin_wall_it_crosses(monkeypatch):
+    wall = walkable(np.array([[0.6, -3.0], [0.8, -3.0], [0.8, 3.0], [0.6, 3.0]]))  # across the line at x = 0.7
+    start = np.array([-2.0, 0.0])
+
+    def bend_aside(pos, head, start, radius, walkable, dt):  # a bend that improves a graze, not the crossing
+        pos[:, 1] -= 0.1
+        return True
+
+    monkeypatch.setattr(P, "off_obstacles", bend_aside)
+    pos, head = east(0.0)
+    assert P.keep_out(pos, head, start, 0.3, wall, 0.1, steps=40)
+    assert wall.signed_clearance(pos).min() >= 0.3 - P.CLEAR_TOLERANCE  # stopped before the wall all the same
+    assert pos[-1, 0] > 0.0  # after walking up to it

@@ -104,6 +104,9 @@ DETOUR_MARGIN = 0.05  # metres beyond touching that a detour passes the plans in
 OBSTACLE_BENDS = 4  # bends a chosen plan may take out of an obstacle's way (`off_obstacles`)
 OBSTACLE_SIDEWAYS = 0.5  # `off_obstacles` bends a plan only where more room lies this much to its side
 STOP_SHORT_STEPS = 5  # steps over which a plan into a wall comes to rest before it (`stop_short`)
+# metres: a centre closer than this to an obstacle counts as in it for `stop_short` (the raster's pixel is
+# 0.083 m: a centre 0.03 m inside the doorway's wall read 0.05 m outside)
+STOP_SHORT_DEPTH = 0.1
 HALT_OVERLAP = 0.1  # metres two discs may overlap by in a plan before both agents stop short (the score: 0.5 m)
 CLEAR_TOLERANCE = 0.05  # metres a body may touch an obstacle by before a path edit counts as taking it in
 DEFAULTS = {"samples": 20, "steps": 10, "guidance_weight_cfg": 0.0, "guidance_mode": "clean", "through_denoiser": True,
@@ -711,8 +714,7 @@ class TracePlanner:
         if guided and scene.guidance.obstacle_avoidance and (scene.obstacles or scene.walkable) and self.locked is None:
             executed = executed_steps(scene.duration, state.time, dt, horizon)
             for i in rows:
-                if off_obstacles(pos[i], head[i], start[i], radii[i], memory.walkable, dt) \
-                        or stop_short(pos[i], head[i], start[i], radii[i], memory.walkable, dt, executed):
+                if keep_out(pos[i], head[i], start[i], radii[i], memory.walkable, dt, executed):
                     speeds[i] = path_speeds(start[i], pos[i], dt)
         if use_stops:  # standing still from the step the stop holds an agent
             speeds = np.where(stops.held[rows, result.chosen][:, None] <= np.arange(horizon), 0.0, speeds)
@@ -896,6 +898,14 @@ def _detour(positions: np.ndarray, speeds: Optional[np.ndarray], headings: np.nd
     return True
 
 
+def keep_out(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: float, walkable: "G.WalkableMap",
+             dt: float, steps: int) -> bool:
+    """In place, a chosen plan kept out of obstacles: `off_obstacles`, then `stop_short` on what that
+    leaves (a bend out of one box can still cross a thin wall). Returns whether the plan changed."""
+    bent = off_obstacles(pos, head, start, radius, walkable, dt)
+    return stop_short(pos, head, start, radius, walkable, dt, steps) or bent
+
+
 def off_obstacles(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: float, walkable: "G.WalkableMap",
                   dt: float) -> bool:
     """In place, a chosen plan (T, 2) / (T,) that comes closer than its disc `radius` to an obstacle bent out
@@ -938,17 +948,17 @@ def stop_short(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: flo
                dt: float, steps: int) -> bool:
     """In place, a chosen plan (T, 2) / (T,) whose centre goes into an obstacle within its first `steps` (a
     plan through a thin wall, which `off_obstacles` cannot bend) stops at its last step clear by its disc
-    before that, settling there over STOP_SHORT_STEPS steps (`settle`), and stands; the next plans try again.
-    False where it does not go in, or has no such step."""
-    room = walkable.signed_clearance(pos[:steps])
-    inside = np.flatnonzero(room < 0)
-    if not len(inside):
+    before that (where none is, at its roomiest step before it: an agent walking along a wall), settling there
+    over STOP_SHORT_STEPS steps (`settle`), and stands (where the first step goes in, where it stands); the
+    next plans try again. False where it does not go in, or starts inside."""
+    room = walkable.signed_clearance(np.concatenate([start[None], pos[:steps]]))  # the start, then the steps
+    inside = np.flatnonzero(room < STOP_SHORT_DEPTH)
+    if not len(inside) or inside[0] == 0:
         return False
     clear = np.flatnonzero(room[:inside[0]] >= radius - CLEAR_TOLERANCE)
-    if not len(clear):
-        return False
-    j = int(clear[-1])
-    settle(pos, head, start, float(head[0]), pos[j].copy(), j - STOP_SHORT_STEPS if j >= STOP_SHORT_STEPS else -1, dt)
+    j = (int(clear[-1]) if len(clear) else int(np.argmax(room[:inside[0]]))) - 1  # a step of pos; -1: the start
+    target = start.copy() if j < 0 else pos[j].copy()
+    settle(pos, head, start, float(head[0]), target, j - STOP_SHORT_STEPS if j >= STOP_SHORT_STEPS else -1, dt)
     return True
 
 
