@@ -946,11 +946,12 @@ def off_obstacles(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: 
 
 def stop_short(pos: np.ndarray, head: np.ndarray, start: np.ndarray, radius: float, walkable: "G.WalkableMap",
                dt: float, steps: int) -> bool:
-    """In place, a chosen plan (T, 2) / (T,) whose centre goes into an obstacle within its first `steps` (a
-    plan through a thin wall, which `off_obstacles` cannot bend) stops at its last step clear by its disc
-    before that (where none is, at its roomiest step before it: an agent walking along a wall), settling there
-    over STOP_SHORT_STEPS steps (`settle`), and stands (where the first step goes in, where it stands); the
-    next plans try again. False where it does not go in, or starts inside."""
+    """In place, a chosen plan (T, 2) / (T,) whose centre comes within STOP_SHORT_DEPTH of an obstacle (or
+    into it) within its first `steps` (a plan through a thin wall, which `off_obstacles` cannot bend) stops
+    at its last step clear by its disc before that (where none is, at its roomiest step before it: an agent
+    walking along a wall), settling there over STOP_SHORT_STEPS steps (`settle`), and stands (where the
+    first step goes in, where it stands); the next plans try again. False where it does not go in, or
+    starts that close."""
     room = walkable.signed_clearance(np.concatenate([start[None], pos[:steps]]))  # the start, then the steps
     inside = np.flatnonzero(room < STOP_SHORT_DEPTH)
     if not len(inside) or inside[0] == 0:
