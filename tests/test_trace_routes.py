@@ -19,10 +19,13 @@ def scene(agents, **extra):
     return CrowdScene.from_dict({"version": 1, "duration": 20.0, "agents": agents, **extra})
 
 
-def aims(s, time, reached, start=None, headings=None):
-    spots = P.stand_spots(s, P.G.WalkableMap(maps.WorldRaster.from_scene(s)))[0]
+def aims(s, time, reached, start=None, headings=None, clearance=None):
+    """The planner's targets; with `clearance`, obstacles count where a body of that radius cannot stand."""
+    world = P.G.WalkableMap(maps.WorldRaster.from_scene(s))
+    spots = P.stand_spots(s, world)[0]
     start = s.positions() if start is None else start
-    return P.targets(s, P.Routes(s), spots, start, time, reached, 52, 0.1, headings)
+    clear = None if clearance is None else (lambda p: world.clearance(p) >= clearance)
+    return P.targets(s, P.Routes(s), spots, start, time, reached, 52, 0.1, headings, clear)
 
 
 def test_agents_sent_to_one_spot_get_stand_spots_around_it_apart_and_clear_of_obstacles():
@@ -116,11 +119,7 @@ def test_an_agent_well_off_its_route_turns_first_and_one_facing_a_wall_turns_soo
         """The turn (degrees) of an agent at the origin heading `heading_deg`, its goal 8 m east."""
         s = scene([{"id": "a", "position": [0, 0], "heading": 0.0, "waypoints": [{"position": [8.0, 0.0]}]}],
                   obstacles=list(obstacles))
-        world = P.G.WalkableMap(maps.WorldRaster.from_scene(s))
-        spots = P.stand_spots(s, world)[0]
-        t = P.targets(s, P.Routes(s), spots, s.positions(), 0.0, [0], 52, 0.1, np.radians([heading_deg]),
-                      lambda p: world.clearance(p) >= 0.3)
-        return math.degrees(t.turn[0])
+        return math.degrees(aims(s, 0.0, [0], headings=np.radians([heading_deg]), clearance=0.3).turn[0])
 
     # pushed 70 degrees off its goal in a crowd, the model's samples walk on: it turns first (not at 50)
     assert turn(70.0) == pytest.approx(-70.0, abs=0.5)
